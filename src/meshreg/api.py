@@ -1,0 +1,197 @@
+"""The Python API: ``register(scan, ...) -> Registration``. The CLI calls exactly this."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from meshreg import align, prepare
+from meshreg.errors import MeshregError
+from meshreg.registration import Registration
+from meshreg.scan import Scan, load_scan
+from meshreg.template import Template, load_template
+
+METHODS = ("nicp",)
+
+
+def register(
+    scan: Scan | str,
+    template: Template | str = "anny",
+    method: str = "nicp",
+    landmarks=None,
+    units: str = "auto",
+    up: str = "z",
+    options=None,
+    progress: bool = False,
+    seed: int = 0,
+) -> Registration:
+    """Fit ``template`` to ``scan``; the result is in the scan's own units and frame.
+
+    scan: a :class:`Scan` or a file path. template: ``"anny"``, a mesh path or a Template.
+    landmarks: a JSON path, or (idx (L,), points (L, 3)) in the scan's units and frame.
+    options: method options (:class:`~meshreg.methods.nicp.NicpOptions` for ``nicp``).
+    """
+    if method not in METHODS:
+        raise MeshregError(f"unknown method '{method}'; choose one of {', '.join(METHODS)}")
+    timings = {}
+    t0 = time.perf_counter()
+    if not isinstance(scan, Scan):
+        scan = load_scan(scan)
+    timings["load_scan"] = time.perf_counter() - t0
+
+    t = time.perf_counter()
+    generic = not (isinstance(template, Template) and template.name == "anny") and str(getattr(template, "name", template)) != "anny"
+    if generic and units == "auto":
+        units = "m"  # a mesh-file template shares the scan's units
+    if isinstance(template, Template):
+        tmpl = template
+        frame = prepare.make_frame(scan, units, up, expected_size_m=tmpl.size)
+    elif str(template) == "anny":
+        tmpl = load_template("anny")
+        frame = prepare.make_frame(scan, units, up, expected_size_m=tmpl.size)
+    else:
+        frame = prepare.make_frame(scan, units, up, expected_size_m=1.0) if False else prepare.Frame(
+            scale=prepare.UNIT_SCALE[units] if units in prepare.UNIT_SCALE else _bad_units(units),
+            rotation=prepare.up_rotation(up), units=units, up=up)
+        tmpl = load_template(template, frame)
+    timings["template"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    target = prepare.prepare_target(scan, frame, remove_floor=not generic, rng=np.random.default_rng(seed))
+    timings["prepare"] = time.perf_counter() - t
+
+    lm = None
+    if landmarks is not None:
+        from meshreg.landmarks import load_landmarks
+
+        idx, pts = load_landmarks(landmarks, len(tmpl.vertices)) if isinstance(landmarks, (str, bytes)) or hasattr(landmarks, "__fspath__") else landmarks
+        lm = (np.asarray(idx, np.int64), frame.to_canonical(np.asarray(pts, np.float64)))
+
+    t = time.perf_counter()
+    sim, align_info = align.prealign(tmpl.vertices, target.points, lm, rng=np.random.default_rng(seed))
+    timings["prealign"] = time.perf_counter() - t
+    from meshreg.methods import nicp as nicp_mod
+
+    opts = options or nicp_mod.NicpOptions()
+    if opts.shape_prior and tmpl.name == "anny":
+        from meshreg.shape_prior import fit_phenotype
+
+        t = time.perf_counter()
+        rest, sim, prior_info = fit_phenotype(target.points, target.normals, sim, seed=seed, free_scale=opts.prior_free_scale)
+        tmpl = tmpl.with_vertices(rest)
+        align_info["shape_prior"] = prior_info
+        timings["shape_prior"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    verts_c, conf, match, history = run_nicp(tmpl, target, sim, opts, lm, progress)
+    timings["nicp"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    out = frame.to_scan(verts_c)
+    corr = _nearest_raw(scan, frame, verts_c, match)
+    timings["finish"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - t0
+    return Registration(
+        vertices=out,
+        faces=tmpl.faces.copy(),
+        correspondences=corr,
+        confidence=conf,
+        method=method,
+        history=history,
+        timings=timings,
+        settings=opts.as_dict(),
+        units=frame.units,
+        info={
+            "template": tmpl.name,
+            "up": frame.up,
+            "prealign": align_info,
+            "target_points": int(len(target.points)),
+            "scan_points": int(target.n_raw),
+            "removed_points": target.removed,
+            "landmarks": 0 if lm is None else int(len(lm[0])),
+        },
+    )
+
+
+def _bad_units(units):
+    raise MeshregError(f"--units must be one of auto, m, cm, mm; got '{units}'")
+
+
+def run_nicp(tmpl: Template, target, sim, opts, lm, progress=False):
+    """Coarse NICP on the working template, affines carried to full resolution, full refine.
+
+    Returns canonical vertices (V, 3), confidence (V,), match index into target (V,), history.
+    """
+    from meshreg.methods.nicp import NicpSolver, NicpTarget, apply_affines
+
+    coarse = tmpl.coarse(opts.working_vertices)
+    size = tmpl.size * sim.scale
+    centre = sim.apply(tmpl.vertices).mean(axis=0)
+    norm = lambda p: (p - centre) / size
+    tgt = NicpTarget(norm(target.points), target.normals, target.border)
+    cv = norm(sim.apply(coarse.vertices_for(tmpl.vertices)))
+    solver = _cached_solver(coarse, cv, opts.gamma)
+    lm_c = None
+    if lm is not None:
+        _, near = cKDTree(coarse.vertices_for(tmpl.vertices)).query(tmpl.vertices[lm[0]])
+        lm_c = (near, norm(lm[1]))
+    bar = _progress_bar(len(opts.stiffness) * opts.max_inner, progress)
+    cb = (lambda level, inner, h: bar.update(1)) if bar else None
+    x_c, history = solver.run(tgt, opts, landmarks=lm_c, progress=cb)
+    if bar:
+        bar.close()
+    fv = norm(sim.apply(tmpl.vertices))
+    x_full = coarse.upsample(x_c.reshape(-1, 4, 3)).reshape(-1, 3)
+    if opts.refine_full > 0 and len(coarse.vertices) < len(tmpl.vertices):
+        full = _cached_solver(tmpl, fv, opts.gamma)
+        lm_f = None if lm is None else (lm[0], norm(lm[1]))
+        ref_opts = type(opts)(**{**opts.as_dict(), "max_inner": opts.refine_full})
+        x_full, h2 = full.run(tgt, ref_opts, x0=x_full, landmarks=lm_f, levels=[opts.stiffness[-1]])
+        for h in h2:
+            h["full_resolution"] = True
+        history += h2
+        solver = full
+    pos = apply_affines(fv, x_full)
+    full_solver = solver if len(coarse.vertices) == len(tmpl.vertices) or opts.refine_full > 0 else None
+    faces = tmpl.faces
+    w, dist, match = _final_match(pos, faces, tgt, opts)
+    sigma = 0.01 / size * 1.0
+    conf = np.where(match >= 0, np.exp(-((dist / sigma) ** 2)), 0.0)
+    return pos * size + centre, conf, match, history
+
+
+def _final_match(pos, faces, tgt, opts):
+    from meshreg import geometry
+
+    dist, j = tgt.tree.query(pos)
+    nx = geometry.vertex_normals(pos, faces)
+    cos = np.einsum("vd,vd->v", nx, tgt.normals[j])
+    ok = (dist < opts.max_distance) & ~tgt.border[j] & (cos > np.cos(np.deg2rad(opts.max_normal_angle_deg)))
+    return ok, dist, np.where(ok, j, -1)
+
+
+def _cached_solver(obj, vertices, gamma):
+    from meshreg.methods.nicp import NicpSolver
+
+    cache = obj.__dict__.setdefault("_solvers", {})
+    if gamma not in cache:
+        cache[gamma] = NicpSolver(vertices, obj.faces, obj.edges, gamma)
+    solver = cache[gamma]
+    solver.vertices = vertices
+    return solver
+
+
+def _nearest_raw(scan, frame, verts_c, match):
+    """(V,) index of each vertex's nearest raw scan point/vertex, -1 where unmatched."""
+    raw = frame.to_canonical(scan.points)
+    _, idx = cKDTree(raw).query(verts_c)
+    return np.where(match >= 0, idx, -1).astype(np.int64)
+
+
+def _progress_bar(total, enabled):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc="nicp", unit="it", leave=False)

@@ -1,0 +1,98 @@
+"""Anny, the built-in body model: one cached model, posing, body parts.
+
+Anny's frame: metres, z up, front is -y. Pose parameters are Anny's ``local-ref`` 4x4
+local transforms (B, J, 4, 4) whose rotation axes are world-aligned at rest
+(x: sagittal flexion, y: frontal ab/adduction, z: vertical twist).
+"""
+from __future__ import annotations
+
+import contextlib
+import functools
+import io
+import os
+import warnings
+
+import numpy as np
+import torch
+
+PART_NAMES = ("head", "torso", "arms", "hands", "legs", "feet")
+
+
+@functools.lru_cache(maxsize=1)
+def anny_model():
+    """The default Anny model (13,718 vertices), float64, CPU. First call ~45-85 s, then < 1 s."""
+    with _quiet():
+        import anny
+
+        model = anny.Anny()
+    return model.eval()
+
+
+@contextlib.contextmanager
+def _quiet():
+    """Silence the banner that warp prints on import."""
+    os.environ.setdefault("WARP_LOG_LEVEL", "error")
+    buf_out, buf_err = io.StringIO(), io.StringIO()
+    with warnings.catch_warnings(), contextlib.redirect_stdout(buf_out), contextlib.redirect_stderr(buf_err):
+        warnings.simplefilter("ignore")
+        yield
+
+
+def faces() -> np.ndarray:
+    """(F, 3) int64 triangles of Anny's default topology."""
+    return anny_model().faces.numpy().astype(np.int64)
+
+
+def bone_labels() -> list[str]:
+    return list(anny_model().bone_labels)
+
+
+def identity_pose(batch: int = 1) -> torch.Tensor:
+    """(B, J, 4, 4) identity local transforms (rest pose)."""
+    m = anny_model()
+    return torch.eye(4, dtype=m.dtype)[None, None].repeat(batch, m.bone_count, 1, 1)
+
+
+def pose_bodies(phenotypes: np.ndarray | None = None, poses: torch.Tensor | None = None) -> np.ndarray:
+    """Posed vertices (B, V, 3) in metres for phenotypes (B, 6) in [0, 1] and poses (B, J, 4, 4)."""
+    m = anny_model()
+    if phenotypes is None:
+        phenotypes = np.full((1 if poses is None else len(poses), len(m.phenotype_labels)), 0.5)
+    ph = torch.as_tensor(np.asarray(phenotypes, dtype=np.float64))
+    if poses is None:
+        poses = identity_pose(len(ph))
+    with torch.no_grad():
+        out = m(pose_parameters=poses.to(m.dtype), phenotype_kwargs=ph)
+    return out["vertices"].numpy()
+
+
+@functools.lru_cache(maxsize=1)
+def rest_vertices() -> np.ndarray:
+    """(V, 3) mean phenotype (all 0.5), rest pose."""
+    return pose_bodies()[0]
+
+
+@functools.lru_cache(maxsize=1)
+def vertex_parts() -> np.ndarray:
+    """(V,) int index into PART_NAMES, from each vertex's dominant bone."""
+    m = anny_model()
+    labels = m.bone_labels
+    idx = m.vertex_bone_indices.numpy()
+    w = m.vertex_bone_weights.numpy()
+    dominant = idx[np.arange(len(idx)), np.argmax(w, axis=1)]
+
+    def part_of(name: str) -> int:
+        if name.startswith(("neck", "head", "eye")):
+            return 0
+        if name.startswith(("finger", "metacarpal", "wrist")):
+            return 3
+        if name.startswith(("shoulder", "upperarm", "lowerarm", "clavicle")):
+            return 2
+        if name.startswith(("foot", "toe")):
+            return 5
+        if name.startswith(("upperleg", "lowerleg")):
+            return 4
+        return 1
+
+    table = np.array([part_of(n) for n in labels])
+    return table[dominant]

@@ -1,0 +1,121 @@
+"""Small geometry helpers on numpy arrays: edges, normals, borders, sampling, neighbours."""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+def unique_edges(faces: np.ndarray) -> np.ndarray:
+    """(F, 3) triangles -> (E, 2) undirected edges, each counted once (i < j)."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = np.sort(e, axis=1)
+    return np.unique(e, axis=0)
+
+
+def boundary_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(n_vertices,) bool: vertices on an edge used by exactly one face."""
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    _, inv, counts = np.unique(e, axis=0, return_inverse=True, return_counts=True)
+    border = e[counts[inv.ravel()] == 1]
+    mask = np.zeros(n_vertices, dtype=bool)
+    mask[border.ravel()] = True
+    return mask
+
+
+def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F, 3) unit face normals (zero for degenerate faces)."""
+    v = vertices[faces]
+    n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    return _normalise(n)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) area-weighted unit vertex normals of the deformed positions."""
+    v = vertices[faces]
+    n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])  # (F, 3), length = 2 * area
+    out = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(out, faces[:, k], n)
+    return _normalise(out)
+
+
+def _normalise(n: np.ndarray) -> np.ndarray:
+    length = np.linalg.norm(n, axis=-1, keepdims=True)
+    return np.divide(n, length, out=np.zeros_like(n), where=length > 1e-300)
+
+
+def sample_surface(vertices, faces, count: int, rng: np.random.Generator):
+    """Area-weighted uniform samples: points (count, 3), face index (count,), barycentric (count, 3)."""
+    v = vertices[faces]
+    area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
+    if area.sum() <= 0:
+        raise ValueError("mesh has zero area")
+    fid = rng.choice(len(faces), size=count, p=area / area.sum())
+    r1, r2 = rng.random(count), rng.random(count)
+    s = np.sqrt(r1)
+    bary = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
+    pts = np.einsum("nk,nkd->nd", bary, v[fid])
+    return pts, fid, bary
+
+
+def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
+    """Indices of one point per occupied voxel (the first met), sorted."""
+    keys = np.floor((points - points.min(0)) / voxel).astype(np.int64)
+    _, idx = np.unique(keys, axis=0, return_index=True)
+    return np.sort(idx)
+
+
+def estimate_normals(points: np.ndarray, k: int = 16) -> np.ndarray:
+    """(N, 3) unit normals from local PCA, consistently oriented (Hoppe et al. 1992).
+
+    Orientation propagates over a minimum spanning tree of the k-NN graph, seeded with the
+    highest point's normal pointing up (+z); for a closed body this points outward.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
+
+    n = len(points)
+    k = min(k, n)
+    tree = cKDTree(points)
+    dist, nbr = tree.query(points, k=k)
+    local = points[nbr] - points[nbr].mean(axis=1, keepdims=True)  # (N, k, 3)
+    cov = np.einsum("nki,nkj->nij", local, local)
+    _, vecs = np.linalg.eigh(cov)
+    normals = vecs[:, :, 0].copy()  # smallest eigenvalue's vector
+    # weight edges by 1 - |n_i . n_j| so the tree follows smooth regions
+    rows = np.repeat(np.arange(n), k - 1)
+    cols = nbr[:, 1:].ravel()
+    w = 1.0 - np.abs(np.einsum("nd,nd->n", normals[rows], normals[cols])) + 1e-6
+    graph = coo_matrix((w, (rows, cols)), shape=(n, n)).tocsr()
+    graph = graph.maximum(graph.T)
+    mst = minimum_spanning_tree(graph)
+    mst = mst + mst.T
+    n_comp, labels = connected_components(mst, directed=False)
+    sign = np.ones(n)
+    for c in range(n_comp):
+        members = np.flatnonzero(labels == c)
+        seed = members[np.argmax(points[members, 2])]
+        if normals[seed, 2] < 0:
+            normals[seed] *= -1
+        order, pred = breadth_first_order(mst, seed, directed=False, return_predecessors=True)
+        # a child flips relative to its parent; accumulate flips along BFS order
+        flip = np.einsum("nd,nd->n", normals[order[1:]], normals[pred[order[1:]]]) < 0
+        rel = np.ones(n)
+        rel[order[1:]] = np.where(flip, -1.0, 1.0)
+        for node in order[1:]:
+            sign[node] = sign[pred[node]] * rel[node]
+    return normals * sign[:, None]
+
+
+def border_points(points: np.ndarray, normals: np.ndarray, k: int = 30, threshold: float = 0.45) -> np.ndarray:
+    """(N,) bool: points on the border of a point cloud's surface.
+
+    A border point's neighbours lie to one side: the tangential offset of their centroid,
+    relative to their mean distance, exceeds ``threshold``.
+    """
+    tree = cKDTree(points)
+    dist, nbr = tree.query(points, k=min(k, len(points)))
+    off = points[nbr].mean(axis=1) - points
+    off -= np.einsum("nd,nd->n", off, normals)[:, None] * normals
+    scale = dist[:, 1:].mean(axis=1) + 1e-12
+    return np.linalg.norm(off, axis=1) / scale > threshold

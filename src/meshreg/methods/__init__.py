@@ -1,0 +1,1 @@
+"""Registration methods. Each exposes ``register(template, target, ...) -> Registration``-ready arrays."""

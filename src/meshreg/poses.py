@@ -1,0 +1,73 @@
+"""A pose sampler for Anny with joint limits, from everyday to wide poses.
+
+Limits are (min, max) degrees about Anny's world-aligned local axes (x: flexion,
+y: ab/adduction, z: twist), written for the left side; the right side mirrors y and z.
+Signs were measured on Anny 0.6.2: +x at the knee bends it backwards (flexion), -x at the
+hip lifts the leg forward, -y at the left shoulder raises the arm sideways.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+# bone: ((xmin, xmax), (ymin, ymax), (zmin, zmax))
+JOINT_LIMITS_DEG = {
+    "spine01": ((-8, 15), (-8, 8), (-10, 10)),
+    "spine02": ((-8, 15), (-8, 8), (-10, 10)),
+    "spine03": ((-8, 15), (-8, 8), (-10, 10)),
+    "spine04": ((-5, 10), (-5, 5), (-8, 8)),
+    "neck01": ((-20, 30), (-20, 20), (-35, 35)),
+    "head": ((-15, 20), (-10, 10), (-20, 20)),
+    "clavicle.L": ((-5, 5), (-10, 5), (-10, 10)),
+    "upperarm01.L": ((-120, 40), (-100, 25), (-50, 50)),
+    "lowerarm01.L": ((-130, 0), (0, 0), (-20, 20)),
+    "wrist.L": ((-45, 45), (-20, 20), (-30, 30)),
+    "upperleg01.L": ((-90, 20), (-40, 10), (-30, 30)),
+    "lowerleg01.L": ((0, 120), (0, 0), (-10, 10)),
+    "foot.L": ((-25, 30), (-10, 10), (-10, 10)),
+}
+
+
+def mirrored_limits() -> dict:
+    """JOINT_LIMITS_DEG with the right side added (y and z mirrored)."""
+    out = {}
+    for bone, (lx, ly, lz) in JOINT_LIMITS_DEG.items():
+        out[bone] = (lx, ly, lz)
+        if bone.endswith(".L"):
+            mir = lambda r: (-r[1], -r[0])
+            out[bone[:-2] + ".R"] = (lx, mir(ly), mir(lz))
+    return out
+
+
+def sample_pose_angles(rng: np.random.Generator, wideness: float = 0.5) -> dict:
+    """{bone: (3,) radians}: each axis uniform in ``wideness`` times its limit range around 0.
+
+    wideness 0 is the rest pose, ~0.3 everyday poses, 1.0 the full joint range.
+    """
+    out = {}
+    for bone, lims in mirrored_limits().items():
+        ang = []
+        for lo, hi in lims:
+            ang.append(np.deg2rad(rng.uniform(lo * wideness, hi * wideness)))
+        out[bone] = np.array(ang)
+    return out
+
+
+def angles_to_pose(angles: dict, bone_labels: list[str], dtype=torch.float64) -> torch.Tensor:
+    """{bone: rotation vector (3,)} -> (1, J, 4, 4) local-ref transforms."""
+    import roma
+
+    pose = torch.eye(4, dtype=dtype)[None].repeat(len(bone_labels), 1, 1)
+    for bone, rv in angles.items():
+        if bone in bone_labels:
+            pose[bone_labels.index(bone), :3, :3] = roma.rotvec_to_rotmat(torch.as_tensor(rv, dtype=dtype))
+    return pose[None]
+
+
+def within_limits(angles: dict, slack_deg: float = 1e-6) -> bool:
+    lim = mirrored_limits()
+    for bone, rv in angles.items():
+        for a, (lo, hi) in zip(np.rad2deg(rv), lim[bone]):
+            if a < lo - slack_deg or a > hi + slack_deg:
+                return False
+    return True

@@ -1,0 +1,215 @@
+"""From a raw :class:`Scan` to a registration target in metres, z up, cleaned and downsampled.
+
+Every transform is recorded in a :class:`Frame` so results go back to the scan's own
+units and frame with :meth:`Frame.to_scan`.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from meshreg import geometry
+from meshreg.errors import MeshregError
+from meshreg.scan import Scan
+
+UNIT_SCALE = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+UP_AXES = ("z", "y", "x", "-z", "-y", "-x")
+
+
+@dataclasses.dataclass
+class Frame:
+    """canonical = rotation @ (scale * p); scan = (rotation.T @ canonical) / scale."""
+
+    scale: float
+    rotation: np.ndarray  # (3, 3)
+    units: str
+    up: str
+
+    def to_canonical(self, p: np.ndarray) -> np.ndarray:
+        return (self.scale * np.asarray(p)) @ self.rotation.T
+
+    def to_scan(self, p: np.ndarray) -> np.ndarray:
+        return (np.asarray(p) @ self.rotation) / self.scale
+
+    def vectors_to_canonical(self, n: np.ndarray) -> np.ndarray:
+        return np.asarray(n) @ self.rotation.T
+
+
+@dataclasses.dataclass
+class Target:
+    """A registration target in the canonical frame.
+
+    points: (N, 3) metres; normals: (N, 3) unit, oriented; border: (N,) bool;
+    removed: how many raw points the cleaning dropped, by reason.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    border: np.ndarray
+    frame: Frame
+    removed: dict
+    n_raw: int
+
+
+def up_rotation(up: str) -> np.ndarray:
+    """(3, 3) rotation taking the scan's up axis to +z (y-up files: front +z goes to -y)."""
+    if up not in UP_AXES:
+        raise MeshregError(f"--up must be one of {', '.join(UP_AXES)}; got '{up}'")
+    table = {
+        "z": np.eye(3),
+        "-z": np.diag([1.0, -1.0, -1.0]),
+        "y": np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]),
+        "-y": np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]]),
+        "x": np.array([[0.0, 0, -1], [0, 1, 0], [1, 0, 0]]),
+        "-x": np.array([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]]),
+    }
+    return table[up]
+
+
+def detect_units(points: np.ndarray, expected_size_m: float = 1.7) -> str:
+    """Guess m, cm or mm from the largest extent, compared with the template's size."""
+    extent = float(np.ptp(points, axis=0).max())
+    best, best_err = None, np.inf
+    for unit, s in UNIT_SCALE.items():
+        err = abs(np.log(extent * s / expected_size_m))
+        if err < best_err:
+            best, best_err = unit, err
+    if best_err > np.log(20):
+        raise MeshregError(
+            f"scan extent {extent:g} fits none of m, cm, mm for a {expected_size_m:.2f} m template; pass --units"
+        )
+    return best
+
+
+def make_frame(scan: Scan, units: str = "auto", up: str = "z", expected_size_m: float = 1.7) -> Frame:
+    if units == "auto":
+        units = detect_units(scan.points, expected_size_m)
+    if units not in UNIT_SCALE:
+        raise MeshregError(f"--units must be one of auto, m, cm, mm; got '{units}'")
+    size = float(np.ptp(scan.points, axis=0).max()) * UNIT_SCALE[units]
+    if not (expected_size_m / 50 <= size <= expected_size_m * 50):
+        raise MeshregError(
+            f"scan is {size:g} m across in {units}, absurd for a {expected_size_m:.2f} m template; check --units"
+        )
+    return Frame(scale=UNIT_SCALE[units], rotation=up_rotation(up), units=units, up=up)
+
+
+def prepare_target(
+    scan: Scan,
+    frame: Frame,
+    max_points: int = 40_000,
+    remove_floor: bool = True,
+    remove_outliers: bool = True,
+    rng: np.random.Generator | None = None,
+) -> Target:
+    """Canonical frame, floor and stray-point removal, downsampling, normals and borders."""
+    rng = np.random.default_rng(0) if rng is None else rng
+    pts = frame.to_canonical(scan.points)
+    removed = {}
+    if scan.is_mesh:
+        pts, normals, border = _mesh_samples(pts, scan.faces, max_points, rng)
+    else:
+        normals = None if scan.normals is None else geometry._normalise(frame.vectors_to_canonical(scan.normals))
+        border = None
+    n_raw = len(scan.points)
+    keep = np.ones(len(pts), dtype=bool)
+    size = float(np.ptp(pts, axis=0).max())
+    if remove_floor:
+        floor = _floor_mask(pts, size)
+        removed["floor"] = int(floor.sum())
+        keep &= ~floor
+    if remove_outliers:
+        stray = _stray_mask(pts, keep, size)
+        removed["stray"] = int(stray.sum())
+        keep &= ~stray
+    pts = pts[keep]
+    normals = None if normals is None else normals[keep]
+    border = None if border is None else border[keep]
+    if len(pts) < 50:
+        raise MeshregError("fewer than 50 points are left after removing floor and stray points")
+    if len(pts) > max_points:
+        voxel = _voxel_for(pts, max_points)
+        idx = geometry.voxel_downsample(pts, voxel)
+        if len(idx) > max_points:
+            idx = np.sort(rng.choice(idx, max_points, replace=False))
+        pts = pts[idx]
+        normals = None if normals is None else normals[idx]
+        border = None if border is None else border[idx]
+    if normals is None or not np.isfinite(normals).all() or (np.linalg.norm(normals, axis=1) < 0.5).mean() > 0.01:
+        normals = geometry.estimate_normals(pts)
+    if border is None:
+        border = geometry.border_points(pts, normals)
+    return Target(points=pts, normals=normals, border=border, frame=frame, removed=removed, n_raw=n_raw)
+
+
+def _voxel_for(pts: np.ndarray, count: int) -> float:
+    """A voxel size giving about ``count`` occupied voxels on a surface."""
+    tree_pts = pts[:: max(1, len(pts) // 20000)]
+    d, _ = cKDTree(tree_pts).query(tree_pts, k=2)
+    spacing = np.median(d[:, 1]) * np.sqrt(len(tree_pts) / len(pts))
+    return float(spacing * np.sqrt(len(pts) / count))
+
+
+def _mesh_samples(pts, faces, count, rng):
+    """Mesh scan -> surface samples with face normals and border flags."""
+    vnorm_ok = np.ptp(pts[faces], axis=1).max(axis=1) > 0
+    faces = faces[vnorm_ok]
+    if len(faces) == 0:
+        raise MeshregError("the mesh has only degenerate faces")
+    n = max(count, 1)
+    samples, fid, _ = geometry.sample_surface(pts, faces, n, rng)
+    fn = geometry.face_normals(pts, faces)
+    on_border = geometry.boundary_vertices(faces, len(pts))
+    border = on_border[faces[fid]].any(axis=1)
+    return samples, fn[fid], border
+
+
+def _floor_mask(pts: np.ndarray, size: float) -> np.ndarray:
+    """Points on a horizontal plane at the bottom that spreads wider than the body above it."""
+    z = pts[:, 2]
+    lo = np.quantile(z, 0.001)
+    band = 0.01 * size
+    hist_edges = np.arange(lo - band, lo + 0.15 * size, band)
+    counts, edges = np.histogram(z, bins=hist_edges)
+    if len(counts) == 0:
+        return np.zeros(len(pts), bool)
+    j = int(np.argmax(counts[: max(1, len(counts) // 2)]))
+    z0 = 0.5 * (edges[j] + edges[j + 1])
+    layer = np.abs(z - z0) < band
+    above = z > z0 + 0.1 * size
+    if layer.sum() < 0.02 * len(pts) or above.sum() < 10:
+        return np.zeros(len(pts), bool)
+    # a floor reaches well beyond the horizontal footprint of what stands on it
+    body_xy = pts[above, :2]
+    c = np.median(body_xy, axis=0)
+    r_body = np.quantile(np.linalg.norm(body_xy - c, axis=1), 0.98)
+    r_layer = np.quantile(np.linalg.norm(pts[layer, :2] - c, axis=1), 0.9)
+    flat = np.std(z[layer]) < 0.5 * band
+    if r_layer > 1.3 * r_body and flat:
+        return z < z0 + 1.5 * band
+    return np.zeros(len(pts), bool)
+
+
+def _stray_mask(pts: np.ndarray, keep: np.ndarray, size: float) -> np.ndarray:
+    """Points not connected to the main surface: small clusters of a radius graph."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    idx = np.flatnonzero(keep)
+    sub = idx if len(idx) <= 30000 else np.sort(np.random.default_rng(1).choice(idx, 30000, replace=False))
+    p = pts[sub]
+    tree = cKDTree(p)
+    d, _ = tree.query(p, k=2)
+    r = max(4.0 * np.median(d[:, 1]), 0.02 * size)
+    pairs = tree.query_pairs(r, output_type="ndarray")
+    g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(p), len(p)))
+    n_comp, labels = connected_components(g, directed=False)
+    sizes = np.bincount(labels)
+    good = sizes[labels] >= max(0.02 * sizes.max(), 20)
+    # every point takes the verdict of its nearest subsample point
+    dnn, nn = tree.query(pts[idx], k=1)
+    mask = np.zeros(len(pts), bool)
+    mask[idx] = ~good[nn] | (dnn > r)
+    return mask

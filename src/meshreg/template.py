@@ -1,0 +1,144 @@
+"""Templates: Anny's default body (the default) or any mesh file.
+
+Topology-only data (edges, the coarse working mesh, its embedding) is computed once per
+template and cached on the object.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+
+import numpy as np
+
+from meshreg import geometry
+from meshreg.errors import MeshregError
+
+
+@dataclasses.dataclass(eq=False)
+class Template:
+    """A template mesh in metres, z up (canonical frame).
+
+    vertices: (V, 3); faces: (F, 3) int64; parts: (V,) int index into part_names, or None.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    name: str = "mesh"
+    parts: np.ndarray | None = None
+    part_names: tuple = ()
+
+    @functools.cached_property
+    def edges(self) -> np.ndarray:
+        """(E, 2) unique undirected edges."""
+        return geometry.unique_edges(self.faces)
+
+    @property
+    def size(self) -> float:
+        """Largest extent in metres."""
+        return float(np.ptp(self.vertices, axis=0).max())
+
+    def with_vertices(self, vertices: np.ndarray) -> "Template":
+        """The same topology with new vertex positions (V, 3), sharing topology caches."""
+        new = Template(np.asarray(vertices, np.float64), self.faces, self.name, self.parts, self.part_names)
+        for key in ("edges", "_coarse", "_solvers"):
+            if key in self.__dict__:
+                new.__dict__[key] = self.__dict__.setdefault(key, {}) if key != "edges" else self.__dict__[key]
+            elif key != "edges":
+                new.__dict__[key] = self.__dict__.setdefault(key, {})
+        return new
+
+    def coarse(self, n_vertices: int) -> "CoarseTemplate":
+        """A decimated working copy with at most ``n_vertices`` vertices, cached per size."""
+        cache = self.__dict__.setdefault("_coarse", {})
+        if n_vertices not in cache:
+            cache[n_vertices] = CoarseTemplate.build(self, n_vertices)
+        return cache[n_vertices]
+
+
+@dataclasses.dataclass(eq=False)
+class CoarseTemplate:
+    """A decimated copy of a template and the embedding of the full vertices in it.
+
+    vertices: (Vc, 3); faces: (Fc, 3); edges: (Ec, 2);
+    embed_faces: (V,) coarse face holding each full vertex's closest point;
+    embed_bary: (V, 3) barycentric coordinates of that point.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    edges: np.ndarray
+    embed_faces: np.ndarray
+    embed_bary: np.ndarray
+    source_faces: np.ndarray  # (Vc, 3) full-template triangle holding each coarse vertex
+    source_bary: np.ndarray  # (Vc, 3)
+
+    @classmethod
+    def build(cls, template: Template, n_vertices: int) -> "CoarseTemplate":
+        v, f = template.vertices, template.faces
+        if len(v) > n_vertices:
+            import fast_simplification
+
+            reduction = 1.0 - n_vertices / len(v)
+            v, f = fast_simplification.simplify(v, f, target_reduction=reduction, agg=5)
+            v = np.asarray(v, np.float64)
+            f = np.asarray(f, np.int64)
+            used = np.unique(f)
+            remap = -np.ones(len(v), np.int64)
+            remap[used] = np.arange(len(used))
+            v, f = v[used], remap[f]
+        ef, eb = embed_points(template.vertices, v, f)
+        sf, sb = embed_points(v, template.vertices, template.faces)
+        return cls(vertices=v, faces=f, edges=geometry.unique_edges(f), embed_faces=ef, embed_bary=eb,
+                   source_faces=template.faces[sf], source_bary=sb)
+
+    def vertices_for(self, full_vertices: np.ndarray) -> np.ndarray:
+        """(Vc, 3) coarse vertex positions following a full-resolution shape (V, 3)."""
+        return np.einsum("ck,ckd->cd", self.source_bary, full_vertices[self.source_faces])
+
+    def upsample(self, coarse_values: np.ndarray) -> np.ndarray:
+        """(Vc, ...) per-coarse-vertex values -> (V, ...) by barycentric interpolation."""
+        tri = self.faces[self.embed_faces]  # (V, 3)
+        return np.einsum("vk,vk...->v...", self.embed_bary, coarse_values[tri])
+
+
+def embed_points(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray):
+    """Closest point of each of ``points`` (P, 3) on the mesh: face (P,), barycentric (P, 3)."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    closest, _, fid = trimesh.proximity.closest_point(mesh, points)
+    bary = trimesh.triangles.points_to_barycentric(vertices[faces[fid]], closest)
+    bary = np.clip(np.nan_to_num(bary, nan=1 / 3), 0, 1)
+    bary /= bary.sum(axis=1, keepdims=True)
+    return fid.astype(np.int64), bary
+
+
+def load_template(spec: str | os.PathLike = "anny", frame=None) -> Template:
+    """``"anny"`` (default) or a mesh file path.
+
+    A mesh-file template is taken to be in the scan's units and frame: pass the scan's
+    :class:`~meshreg.prepare.Frame` to bring it to the canonical frame.
+    """
+    if str(spec) == "anny":
+        return _anny_template()
+    from meshreg.scan import load_scan
+
+    scan = load_scan(spec)
+    if not scan.is_mesh:
+        raise MeshregError(f"{spec}: a template must be a mesh with faces, not a point cloud")
+    v = scan.points if frame is None else frame.to_canonical(scan.points)
+    return Template(vertices=v, faces=scan.faces, name=os.path.basename(str(spec)))
+
+
+@functools.lru_cache(maxsize=1)
+def _anny_template() -> Template:
+    from meshreg import body
+
+    return Template(
+            vertices=body.rest_vertices().copy(),
+            faces=body.faces(),
+            name="anny",
+            parts=body.vertex_parts(),
+            part_names=body.PART_NAMES,
+        )
