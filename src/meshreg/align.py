@@ -92,9 +92,11 @@ def prealign(template_vertices, target_points, landmarks=None, n_yaw: int = 8, r
     for k in range(n_yaw):
         yaw = 360.0 * k / n_yaw
         rot = yaw_matrix(yaw)
-        # put the template's top where the target's top is (robust to missing feet)
-        t = np.array([*(tgt[:, :2].mean(0) - s0 * (rot @ src.mean(0))[:2]), np.quantile(tgt[:, 2], 0.995) - s0 * np.quantile(src[:, 2], 0.995)])
-        init = Similarity(s0, rot, t)
+        if n_yaw > 1:  # a body: put the template's top where the target's top is (robust to missing feet)
+            t = np.array([*(tgt[:, :2].mean(0) - s0 * (rot @ src.mean(0))[:2]), np.quantile(tgt[:, 2], 0.995) - s0 * np.quantile(src[:, 2], 0.995)])
+            init = Similarity(s0, rot, t)
+        else:  # a generic template in the scan's frame: centroids
+            init = Similarity(1.0, rot, tgt.mean(0) - src.mean(0))
         sim, score = icp_similarity(src, tgt, tree, init, iters=12)
         results.append((score, yaw, sim))
     results.sort(key=lambda r: r[0])

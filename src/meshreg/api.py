@@ -69,7 +69,8 @@ def register(
         lm = (np.asarray(idx, np.int64), frame.to_canonical(np.asarray(pts, np.float64)))
 
     t = time.perf_counter()
-    sim, align_info = align.prealign(tmpl.vertices, target.points, lm, rng=np.random.default_rng(seed))
+    sim, align_info = align.prealign(tmpl.vertices, target.points, lm, n_yaw=8 if tmpl.name == "anny" else 1,
+                                     rng=np.random.default_rng(seed))
     timings["prealign"] = time.perf_counter() - t
     from meshreg.methods import nicp as nicp_mod
 

@@ -30,12 +30,28 @@ def anny_model():
 
 @contextlib.contextmanager
 def _quiet():
-    """Silence the banner that warp prints on import."""
-    os.environ.setdefault("WARP_LOG_LEVEL", "error")
+    """Silence what warp (Anny's skinning backend) prints, from Python and from C."""
+    import sys
+
     buf_out, buf_err = io.StringIO(), io.StringIO()
-    with warnings.catch_warnings(), contextlib.redirect_stdout(buf_out), contextlib.redirect_stderr(buf_err):
-        warnings.simplefilter("ignore")
-        yield
+    for s in (sys.stdout, sys.stderr):
+        try:
+            s.flush()
+        except Exception:
+            pass
+    saved = [os.dup(1), os.dup(2)]
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        os.dup2(devnull, 2)
+        with warnings.catch_warnings(), contextlib.redirect_stdout(buf_out), contextlib.redirect_stderr(buf_err):
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in saved + [devnull]:
+            os.close(fd)
 
 
 def faces() -> np.ndarray:
@@ -61,7 +77,7 @@ def pose_bodies(phenotypes: np.ndarray | None = None, poses: torch.Tensor | None
     ph = torch.as_tensor(np.asarray(phenotypes, dtype=np.float64))
     if poses is None:
         poses = identity_pose(len(ph))
-    with torch.no_grad():
+    with torch.no_grad(), _quiet():
         out = m(pose_parameters=poses.to(m.dtype), phenotype_kwargs=ph)
     return out["vertices"].numpy()
 

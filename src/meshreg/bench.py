@@ -1,0 +1,155 @@
+"""The benchmark suite: seeded synthetic cases, our NICP and trimesh's nricp_amberg side by side.
+
+Each case is scored against Anny ground truth (V2V in mm, surface distances, wall time,
+peak memory). The peer gets the centroid pre-alignment a careful user would do.
+"""
+from __future__ import annotations
+
+import dataclasses
+import resource
+import time
+import traceback
+
+import numpy as np
+
+from meshreg import metrics
+from meshreg.synth import SynthOptions, body_case
+
+
+@dataclasses.dataclass
+class BenchCase:
+    name: str
+    options: SynthOptions
+    seed: int
+
+
+def suite(quick: bool = True) -> list[BenchCase]:
+    """The seeded cases. quick: one seed per case; full: three."""
+    base = {
+        "rest_shape_points": SynthOptions(kind="points", n_points=60_000),
+        "rest_shape_mesh": SynthOptions(kind="mesh"),
+        "everyday_landmarks": SynthOptions(kind="points", wideness=0.35, n_landmarks=24),
+        "partial_view": SynthOptions(kind="partial", n_points=40_000),
+        "clutter_mm_yaw": SynthOptions(kind="points", wideness=0.15, floor=True, stray=400, units="mm", yaw_deg=None, offset_m=0.5),
+        "wide_pose": SynthOptions(kind="points", wideness=0.8),
+    }
+    seeds = (1000,) if quick else (1000, 1001, 1002)
+    return [BenchCase(f"{name}" + ("" if quick else f"_{s}"), opts, s + 17 * i) for i, (name, opts) in enumerate(base.items()) for s in seeds]
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def run_ours(case, method="nicp") -> dict:
+    from meshreg import body
+    from meshreg.api import register
+
+    lm = None
+    if case.landmarks:
+        lm = (np.array([l["vertex"] for l in case.landmarks]), np.array([l["point"] for l in case.landmarks]))
+    t = time.perf_counter()
+    reg = register(case.scan, method=method, landmarks=lm, units="auto")
+    dt = time.perf_counter() - t
+    scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[case.meta["units"]]
+    out = metrics.v2v(reg.vertices, case.gt, scale, body.vertex_parts(), body.PART_NAMES)
+    out.update(metrics.surface_distance(reg.vertices, reg.faces, case.scan.points, scale))
+    out["seconds"] = dt
+    out["prealign_yaw_deg"] = reg.info["prealign"].get("yaw_deg")
+    return out
+
+
+def run_peer(case, template_vertices, template_faces) -> dict:
+    """trimesh.registration.nricp_amberg with defaults, centroid pre-aligned."""
+    import trimesh
+    from trimesh.registration import nricp_amberg
+
+    scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[case.meta["units"]]
+    pts = case.scan.points * scale  # the peer has no unit handling: give it metres
+    src = template_vertices - template_vertices.mean(0) + pts.mean(0)
+    source = trimesh.Trimesh(src, template_faces, process=False)
+    kwargs = {}
+    if case.landmarks:
+        kwargs["source_landmarks"] = np.array([l["vertex"] for l in case.landmarks])
+        kwargs["target_positions"] = np.array([l["point"] for l in case.landmarks]) * scale
+    t = time.perf_counter()
+    try:
+        if case.scan.is_mesh:
+            target = trimesh.Trimesh(pts, case.scan.faces, process=False)
+            verts = nricp_amberg(source, target, **kwargs)
+        else:
+            verts = nricp_amberg(source, pts, use_faces=False, **kwargs)
+    except Exception as exc:  # the peer's own failure is a result
+        return {"error": f"{type(exc).__name__}: {str(exc).splitlines()[0][:120] if str(exc) else ''}", "seconds": time.perf_counter() - t}
+    dt = time.perf_counter() - t
+    from meshreg import body
+
+    out = metrics.v2v(np.asarray(verts), case.gt * scale, 1.0, body.vertex_parts(), body.PART_NAMES)
+    out["seconds"] = dt
+    return out
+
+
+def run_bench(quick: bool = True, peer: bool = True, progress: bool = True, cases=None) -> dict:
+    """Run the suite; returns {"cases": [...], "summary": {...}}."""
+    from meshreg import body
+    from meshreg.template import load_template
+
+    tmpl = load_template("anny")
+    rows = []
+    todo = suite(quick)
+    if cases:
+        todo = [c for c in todo if any(c.name.startswith(k) for k in cases)]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(todo), desc="bench", unit="case")
+    for bc in todo:
+        case = body_case(bc.seed, bc.options, bc.name)
+        row = {"case": bc.name, "seed": bc.seed, "kind": bc.options.kind, "units": bc.options.units,
+               "scan_points": int(len(case.scan.points))}
+        try:
+            row["ours"] = run_ours(case)
+        except Exception as exc:
+            row["ours"] = {"error": f"{type(exc).__name__}: {exc}", "trace": traceback.format_exc(limit=3)}
+        if peer:
+            row["peer"] = run_peer(case, tmpl.vertices, tmpl.faces)
+            o, p = row["ours"], row["peer"]
+            if "v2v_mean_mm" in o and "v2v_mean_mm" in p:
+                row["v2v_ratio_peer_over_ours"] = p["v2v_mean_mm"] / o["v2v_mean_mm"]
+            if "seconds" in o and "seconds" in p and "error" not in p:
+                row["speedup_vs_peer"] = p["seconds"] / o["seconds"]
+        row["peak_rss_mb"] = _peak_rss_mb()
+        rows.append(row)
+        if bar:
+            bar.update(1)
+            bar.set_postfix_str(f"{bc.name}: {row['ours'].get('v2v_mean_mm', float('nan')):.1f} mm")
+    if bar:
+        bar.close()
+    ours = [r["ours"]["v2v_mean_mm"] for r in rows if "v2v_mean_mm" in r["ours"]]
+    summary = {"cases": len(rows), "ours_v2v_median_mm": float(np.median(ours)) if ours else None,
+               "ours_seconds_median": float(np.median([r["ours"]["seconds"] for r in rows if "seconds" in r["ours"]])) if ours else None}
+    if peer:
+        sp = [r["speedup_vs_peer"] for r in rows if "speedup_vs_peer" in r]
+        summary["speedup_vs_peer_median"] = float(np.median(sp)) if sp else None
+        summary["ours_better_than_peer_on_all"] = all(
+            ("error" in r["peer"]) or r["ours"].get("v2v_mean_mm", np.inf) < r["peer"].get("v2v_mean_mm", np.inf) for r in rows)
+    import platform
+
+    return {"quick": quick, "peer": peer, "machine": {"cpus": __import__("os").cpu_count(), "python": platform.python_version()},
+            "cases": rows, "summary": summary}
+
+
+def format_table(result: dict) -> str:
+    head = f"{'case':24s} {'ours mm':>8s} {'p90':>6s} {'<10mm':>6s} {'s':>6s} | {'peer mm':>8s} {'s':>6s} | {'v2v x':>6s} {'speed x':>7s}"
+    lines = [head, "-" * len(head)]
+    for r in result["cases"]:
+        o, p = r["ours"], r.get("peer", {})
+        f = lambda d, k, fmt: (fmt % d[k]) if k in d else "-"
+        peer_mm = f(p, "v2v_mean_mm", "%.1f") if "error" not in p else "fail"
+        lines.append(
+            f"{r['case']:24s} {f(o, 'v2v_mean_mm', '%.1f'):>8s} {f(o, 'v2v_p90_mm', '%.1f'):>6s} {f(o, 'within_10mm', '%.2f'):>6s} "
+            f"{f(o, 'seconds', '%.1f'):>6s} | {peer_mm:>8s} {f(p, 'seconds', '%.1f'):>6s} | "
+            f"{f(r, 'v2v_ratio_peer_over_ours', '%.1f'):>6s} {f(r, 'speedup_vs_peer', '%.1f'):>7s}"
+        )
+    return "\n".join(lines)

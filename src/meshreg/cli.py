@@ -1,0 +1,248 @@
+"""The ``meshreg`` command line: a thin layer over the Python API.
+
+Every user error ends with one line on stderr and exit code 2, and writes nothing.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2
+        sys.stderr.write(f"meshreg: error: {message}\n")
+        raise SystemExit(2)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="meshreg", description="Fit a template mesh to scans and point clouds.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    r = sub.add_parser("register", help="register a template to one scan")
+    r.add_argument("scan")
+    r.add_argument("-o", "--out", required=True, help="output mesh (.ply, .obj, .off, .stl, .glb, .npy)")
+    r.add_argument("--method", default="nicp", choices=["nicp"])
+    r.add_argument("--template", default="anny", help="'anny' (default) or a mesh file in the scan's units and frame")
+    r.add_argument("--landmarks", help='JSON list of {"vertex": i, "point": [x, y, z]} in the scan\'s units and frame')
+    r.add_argument("--report", help="JSON report: timings per stage, settings, pre-alignment")
+    r.add_argument("--png", help="picture of the fit coloured by confidence")
+    r.add_argument("--units", default="auto", choices=["auto", "m", "cm", "mm"])
+    r.add_argument("--up", default="z", choices=["z", "y", "x", "-z", "-y", "-x"])
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+
+    s = sub.add_parser("synth", help="make a synthetic scan with ground truth")
+    s.add_argument("out_dir")
+    s.add_argument("--family", default="body", choices=["body", "ellipsoid", "metaballs"])
+    s.add_argument("--kind", default="points", choices=["points", "mesh", "partial"])
+    s.add_argument("--pose", default="rest", help="rest, everyday, wide, or a wideness in [0, 1]")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--points", type=int, default=60_000)
+    s.add_argument("--noise-mm", type=float, default=2.0)
+    s.add_argument("--yaw", default="0", help="degrees, or 'random'")
+    s.add_argument("--offset", type=float, default=0.0, help="random offset of at most this many metres")
+    s.add_argument("--units", default="m", choices=["m", "cm", "mm"])
+    s.add_argument("--floor", action="store_true")
+    s.add_argument("--stray", type=int, default=0, help="number of stray points")
+    s.add_argument("--landmarks", type=int, default=0, help="write this many noisy landmarks")
+    s.add_argument("--no-normals", action="store_true")
+    s.add_argument("--format", default=None, help="scan file format (ply, obj, off, stl, xyz, npy, npz)")
+
+    b = sub.add_parser("bench", help="benchmark against ground truth and trimesh's nricp_amberg")
+    b.add_argument("--quick", action="store_true", help="one seed per case (under 10 minutes)")
+    b.add_argument("--json", help="write results here")
+    b.add_argument("--no-peer", action="store_true", help="skip trimesh's nricp_amberg")
+    b.add_argument("--cases", nargs="*", help="only cases whose name starts with these")
+
+    d = sub.add_parser("demo", help="synthetic scan -> registration -> mesh, JSON and PNG")
+    d.add_argument("--out", default="demo_out")
+    d.add_argument("--seed", type=int, default=7)
+    return p
+
+
+def main(argv=None) -> int:
+    from meshreg.errors import MeshregError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return {"register": cmd_register, "synth": cmd_synth, "bench": cmd_bench, "demo": cmd_demo}[args.command](args)
+    except MeshregError as exc:
+        sys.stderr.write(f"meshreg: error: {exc}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write("meshreg: interrupted\n")
+        return 130
+    except MemoryError:
+        sys.stderr.write("meshreg: error: out of memory\n")
+        return 2
+    except Exception as exc:  # an internal error: one line unless asked for the trace
+        if os.environ.get("MESHREG_DEBUG"):
+            raise
+        sys.stderr.write(f"meshreg: internal error: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''} (set MESHREG_DEBUG=1 for details)\n")
+        return 1
+
+
+def _check_outputs(inputs, outputs):
+    """Refuse an output that is an input, or two outputs on one path; check extensions."""
+    from meshreg.errors import MeshregError
+    from meshreg.scan import MESH_FORMATS
+
+    seen = set()
+    for o in outputs:
+        if o is None:
+            continue
+        po = Path(o).resolve()
+        for i in inputs:
+            if i is not None and Path(i).exists() and po == Path(i).resolve():
+                raise MeshregError(f"output {o} is the input file; choose another path")
+        if po in seen:
+            raise MeshregError(f"two outputs go to {o}")
+        seen.add(po)
+
+
+def cmd_register(args) -> int:
+    from meshreg.api import register
+    from meshreg.errors import MeshregError
+    from meshreg.scan import MESH_FORMATS, load_scan
+
+    _check_outputs([args.scan, args.landmarks, args.template], [args.out, args.report, args.png])
+    ext = Path(args.out).suffix.lower()
+    if ext not in MESH_FORMATS + (".npy",):
+        raise MeshregError(f"--out must end in one of {', '.join(MESH_FORMATS + ('.npy',))}; got '{ext or '(none)'}'")
+    t0 = time.perf_counter()
+    scan = load_scan(args.scan)
+    reg = register(scan, template=args.template, method=args.method, landmarks=args.landmarks,
+                   units=args.units, up=args.up, progress=not args.quiet, seed=args.seed)
+    write_registration(reg, args.out, args.report, args.png, forbid=(args.scan,))
+    wall = time.perf_counter() - t0
+    if not args.quiet:
+        print(f"registered {Path(args.scan).name} -> {args.out}: {len(reg.vertices)} vertices, "
+              f"mean confidence {reg.confidence.mean():.2f}, {wall:.1f} s")
+    return 0
+
+
+def write_registration(reg, out, report=None, png=None, forbid=()):
+    from meshreg.io_utils import save_json, save_npy
+    from meshreg.scan import save_scan
+
+    if Path(out).suffix.lower() == ".npy":
+        save_npy(out, reg.vertices, forbid)
+    else:
+        save_scan(out, reg.vertices, faces=reg.faces, forbid=forbid)
+    if report:
+        save_json(report, reg.report(), forbid)
+    if png:
+        from meshreg.render import render_views
+
+        render_views(png, _z_up(reg), reg.faces, 1.0 - reg.confidence, label="1 - confidence", vmax=1.0, forbid=forbid)
+
+
+def _z_up(reg):
+    from meshreg.prepare import up_rotation
+
+    return reg.vertices @ up_rotation(reg.info.get("up", "z")).T
+
+
+def _pose_wideness(text: str) -> float:
+    from meshreg.errors import MeshregError
+
+    named = {"rest": 0.0, "everyday": 0.35, "wide": 0.8}
+    if text in named:
+        return named[text]
+    try:
+        w = float(text)
+    except ValueError:
+        raise MeshregError(f"--pose must be rest, everyday, wide or a number in [0, 1]; got '{text}'") from None
+    if not 0.0 <= w <= 1.0:
+        raise MeshregError(f"--pose wideness must be in [0, 1]; got {w}")
+    return w
+
+
+def cmd_synth(args) -> int:
+    import numpy as np
+
+    from meshreg import synth
+    from meshreg.errors import MeshregError
+    from meshreg.io_utils import save_json, save_npy
+    from meshreg.scan import Scan, save_scan
+
+    yaw = None if args.yaw == "random" else _float(args.yaw, "--yaw")
+    fmt = args.format or ("ply" if args.kind != "mesh" else "obj")
+    if args.kind == "mesh" and fmt in ("xyz", "npy", "txt"):
+        raise MeshregError(f"--format {fmt} cannot hold a mesh; use ply, obj, off, stl or npz")
+    if args.family == "body":
+        opts = synth.SynthOptions(kind=args.kind, n_points=args.points, wideness=_pose_wideness(args.pose),
+                                  noise_mm=args.noise_mm, yaw_deg=yaw, offset_m=args.offset, floor=args.floor,
+                                  stray=args.stray, units=args.units, normals=not args.no_normals, n_landmarks=args.landmarks)
+        case = synth.body_case(args.seed, opts)
+    elif args.family == "ellipsoid":
+        case = synth.ellipsoid_case(args.seed, n_points=args.points)
+        tv, tf = synth.ellipsoid()
+        save_scan(Path(args.out_dir) / "template.obj", tv, faces=tf)
+    else:
+        v, f = synth.metaballs(args.seed)
+        case = synth.SynthCase(f"metaballs_{args.seed}", Scan(points=v, faces=f), v, {"seed": args.seed})
+        fmt = args.format or "obj"
+    paths = synth.write_case(case, args.out_dir, fmt)
+    print(json.dumps(paths))
+    return 0
+
+
+def _float(text, name):
+    from meshreg.errors import MeshregError
+
+    try:
+        return float(text)
+    except ValueError:
+        raise MeshregError(f"{name} must be a number or 'random'; got '{text}'") from None
+
+
+def cmd_bench(args) -> int:
+    from meshreg.bench import format_table, run_bench
+    from meshreg.io_utils import save_json
+
+    result = run_bench(quick=args.quick, peer=not args.no_peer, cases=args.cases)
+    print(format_table(result))
+    print(json.dumps(result["summary"]))
+    if args.json:
+        save_json(args.json, result)
+    return 0
+
+
+def cmd_demo(args) -> int:
+    import numpy as np
+
+    from meshreg import body, metrics, synth
+    from meshreg.api import register
+    from meshreg.io_utils import save_json
+    from meshreg.render import render_views
+
+    out = Path(args.out)
+    t0 = time.perf_counter()
+    print("building the Anny model (the first run parses its assets, ~1-2 min; later runs < 1 s) ...", flush=True)
+    body.anny_model()
+    case = synth.body_case(args.seed, synth.SynthOptions(kind="points", n_points=60_000, wideness=0.0))
+    paths = synth.write_case(case, out / "scan")
+    t = time.perf_counter()
+    reg = register(paths["scan"], progress=True, seed=0)
+    reg_s = time.perf_counter() - t
+    m = metrics.v2v(reg.vertices, case.gt, 1.0, body.vertex_parts(), body.PART_NAMES)
+    err = metrics.per_vertex_error_mm(reg.vertices, case.gt)
+    write_registration(reg, out / "registered.ply", out / "report.json")
+    report = json.loads((out / "report.json").read_text())
+    report["accuracy"] = m
+    save_json(out / "report.json", report)
+    render_views(out / "registered.png", reg.vertices, reg.faces, err, vmax=30.0,
+                 title=f"meshreg nicp: V2V mean {m['v2v_mean_mm']:.1f} mm, {reg_s:.1f} s")
+    print(f"V2V mean {m['v2v_mean_mm']:.1f} mm (median {m['v2v_median_mm']:.1f}, p90 {m['v2v_p90_mm']:.1f}); "
+          f"register {reg_s:.1f} s; wrote {out}/registered.ply, report.json, registered.png "
+          f"({time.perf_counter() - t0:.0f} s in all)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,146 @@
+"""I/O round trips for every format, and the corpus of bad inputs."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import trimesh
+
+from meshreg import MeshregError, load_scan
+from meshreg.scan import save_scan
+
+
+def _mesh():
+    m = trimesh.creation.icosphere(subdivisions=3)
+    return np.asarray(m.vertices) * 0.8, np.asarray(m.faces, np.int64)
+
+
+@pytest.mark.parametrize("ext", [".obj", ".ply", ".off", ".stl", ".glb"])
+def test_mesh_round_trip(tmp_path, ext):
+    v, f = _mesh()
+    p = tmp_path / f"m{ext}"
+    save_scan(p, v, faces=f)
+    s = load_scan(p)
+    assert s.is_mesh
+    if ext == ".stl":  # STL stores triangle soups: compare surfaces
+        assert np.allclose(np.sort(s.points.round(5), axis=0)[[0, -1]], np.sort(v.round(5), axis=0)[[0, -1]], atol=1e-5)
+    else:
+        np.testing.assert_allclose(s.points, v, atol=1e-5)
+        assert len(s.faces) == len(f)
+
+
+@pytest.mark.parametrize("ext", [".ply", ".xyz", ".txt", ".npy", ".npz"])
+@pytest.mark.parametrize("with_normals", [False, True])
+def test_point_round_trip(tmp_path, ext, with_normals, rng):
+    pts = rng.normal(size=(500, 3))
+    nrm = pts / np.linalg.norm(pts, axis=1, keepdims=True) if with_normals else None
+    p = tmp_path / f"p{ext}"
+    save_scan(p, pts, nrm)
+    s = load_scan(p)
+    assert not s.is_mesh
+    np.testing.assert_allclose(s.points, pts, atol=1e-5)
+    if with_normals:
+        assert s.normals is not None
+        np.testing.assert_allclose(s.normals, nrm, atol=1e-5)
+    else:
+        assert s.normals is None
+
+
+def _write(tmp_path, name, content):
+    p = tmp_path / name
+    p.write_bytes(content if isinstance(content, bytes) else content.encode())
+    return p
+
+
+BAD = {
+    "missing": None,
+    "empty.ply": b"",
+    "unknown.abc": b"1 2 3\n",
+    "random.ply": bytes(np.random.default_rng(1).integers(0, 256, 4096, dtype=np.uint8)),
+    "random.obj": bytes(np.random.default_rng(2).integers(0, 256, 4096, dtype=np.uint8)),
+    "truncated.ply": b"ply\nformat binary_little_endian 1.0\nelement vertex 1000\nproperty float x\nproperty float y\nproperty float z\nend_header\n" + b"\0" * 100,
+    "nan.xyz": "\n".join(["1 2 3"] * 200 + ["nan 0 0"]),
+    "inf.xyz": "\n".join([f"{i} {i%7} {i%5}" for i in range(200)] + ["inf 0 0"]),
+    "one.xyz": "1 2 3\n",
+    "collinear.xyz": "\n".join(f"{i} {2*i} {3*i}" for i in range(300)),
+    "identical.xyz": "\n".join(["1 1 1"] * 300),
+    "words.xyz": "a b c\nd e f\n",
+    "badfaces.obj": "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n",
+    "wrongshape.npy": None,
+}
+
+
+@pytest.mark.parametrize("name", sorted(BAD))
+def test_bad_inputs_raise_one_line(tmp_path, name):
+    if name == "missing":
+        p = tmp_path / "nothing.ply"
+    elif name == "wrongshape.npy":
+        p = tmp_path / name
+        np.save(p, np.zeros((10, 4, 2)))
+    else:
+        p = _write(tmp_path, name, BAD[name])
+    before = p.read_bytes() if p.exists() else None
+    with pytest.raises(MeshregError) as err:
+        s = load_scan(p)
+        # a file that loads must still be refused by registration's sanity checks
+        from meshreg.prepare import make_frame
+
+        make_frame(s)
+    assert "\n" not in str(err.value)
+    if before is not None:
+        assert p.read_bytes() == before
+
+
+def test_units_and_absurd_sizes(rng):
+    from meshreg.prepare import detect_units, make_frame
+    from meshreg.scan import Scan
+
+    body = rng.normal(size=(500, 3)) * [0.2, 0.15, 0.5]
+    body[:, 2] *= 1.7 / np.ptp(body[:, 2])
+    assert detect_units(body) == "m"
+    assert detect_units(body * 100) == "cm"
+    assert detect_units(body * 1000) == "mm"
+    with pytest.raises(MeshregError):
+        make_frame(Scan(points=body * 1e6))  # km-sized in mm
+    with pytest.raises(MeshregError):
+        make_frame(Scan(points=body * 1e-5))  # micrometres
+
+
+def test_up_axis_round_trip(rng):
+    from meshreg.prepare import Frame, up_rotation
+
+    p = rng.normal(size=(50, 3))
+    for up in ("z", "y", "x", "-z", "-y", "-x"):
+        r = up_rotation(up)
+        assert np.allclose(r @ r.T, np.eye(3)) and np.isclose(np.linalg.det(r), 1)
+        fr = Frame(0.001, r, "mm", up)
+        np.testing.assert_allclose(fr.to_scan(fr.to_canonical(p)), p, atol=1e-12)
+        axis = {"z": 2, "y": 1, "x": 0}[up.strip("-")]
+        e = np.zeros(3)
+        e[axis] = -1.0 if up.startswith("-") else 1.0
+        np.testing.assert_allclose(r @ e, [0, 0, 1], atol=1e-12)
+
+
+def test_landmark_file_errors(tmp_path):
+    from meshreg.landmarks import load_landmarks
+
+    cases = {
+        "notjson.json": "{not json",
+        "notlist.json": json.dumps({"vertex": 1}),
+        "badindex.json": json.dumps([{"vertex": 99999, "point": [0, 0, 0]}]),
+        "negindex.json": json.dumps([{"vertex": -1, "point": [0, 0, 0]}]),
+        "badpoint.json": json.dumps([{"vertex": 1, "point": [0, 0]}]),
+        "strpoint.json": json.dumps([{"vertex": 1, "point": ["a", 0, 0]}]),
+        "dup.json": json.dumps([{"vertex": 1, "point": [0, 0, 0]}, {"vertex": 1, "point": [0, 0, 1]}]),
+    }
+    for name, text in cases.items():
+        p = tmp_path / name
+        p.write_text(text)
+        with pytest.raises(MeshregError):
+            load_landmarks(p, 100)
+    ok = tmp_path / "ok.json"
+    ok.write_text(json.dumps([{"vertex": 3, "point": [0.1, 0.2, 0.3]}]))
+    idx, pts = load_landmarks(ok, 100)
+    assert idx.tolist() == [3] and pts.shape == (1, 3)

@@ -1,0 +1,116 @@
+"""Registration end to end: generic templates, agreement with trimesh, Anny via the CLI."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from meshreg import Template, register
+from meshreg.scan import Scan
+
+
+def _pair(seed=0):
+    rng = np.random.default_rng(seed)
+    s = trimesh.creation.icosphere(subdivisions=3)
+    v, f = np.asarray(s.vertices) * [0.29, 0.12, 0.12], np.asarray(s.faces, np.int64)
+    a = np.diag([1.1, 0.9, 1.05])
+    gt = v @ a.T + [0.01, 0.0, 0.02]
+    dense = trimesh.Trimesh(gt, f).subdivide().subdivide()
+    return v, f, gt, dense
+
+
+def test_generic_template_on_ellipsoid():
+    v, f, gt, dense = _pair()
+    reg = register(Scan(points=np.asarray(dense.vertices), faces=np.asarray(dense.faces)), template=Template(v, f, "ellipsoid"), units="m")
+    assert reg.vertices.shape == v.shape
+    err = np.linalg.norm(reg.vertices - gt, axis=1)
+    assert err.mean() < 0.004  # 4 mm on a 0.6 m ellipsoid
+    assert reg.report()["method"] == "nicp"
+
+
+def test_agrees_with_trimesh_on_easy_pair():
+    from trimesh.registration import nricp_amberg
+
+    v, f, gt, dense = _pair(1)
+    ours = register(Scan(points=np.asarray(dense.vertices), faces=np.asarray(dense.faces)), template=Template(v, f, "ellipsoid"), units="m")
+    peer = nricp_amberg(trimesh.Trimesh(v, f, process=False), dense)
+    gap = np.linalg.norm(ours.vertices - peer, axis=1).mean()
+    assert gap < 0.01, gap  # within 1 cm of each other on a 58 cm shape
+    assert np.linalg.norm(ours.vertices - gt, axis=1).mean() <= np.linalg.norm(peer - gt, axis=1).mean() + 1e-3
+
+
+def test_output_in_scan_units_and_frame():
+    """The same scan in mm and y-up gives the same fit, in mm and y-up (a Template object is canonical)."""
+    from meshreg.prepare import up_rotation
+
+    v, f, gt, dense = _pair(2)
+    base = register(Scan(points=np.asarray(dense.vertices), faces=np.asarray(dense.faces)), template=Template(v, f, "e"), units="m")
+    r = up_rotation("y").T  # canonical z-up -> a y-up file
+    scan_mm = np.asarray(dense.vertices) @ r.T * 1000
+    other = register(Scan(points=scan_mm, faces=np.asarray(dense.faces)), template=Template(v, f, "e"), units="mm", up="y")
+    np.testing.assert_allclose(other.vertices / 1000 @ r, base.vertices, atol=2e-3)
+
+
+def _run(*args, **kw):
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    return subprocess.run([sys.executable, "-m", "meshreg.cli", *args], capture_output=True, text=True, env=env, **kw)
+
+
+@pytest.fixture(scope="module")
+def synth_case(tmp_path_factory, anny):
+    out = tmp_path_factory.mktemp("case")
+    r = _run("synth", str(out), "--seed", "3", "--points", "30000", "--landmarks", "24")
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def test_cli_register_end_to_end(synth_case, tmp_path):
+    scan = synth_case / "scan.ply"
+    before = scan.read_bytes()
+    out = tmp_path / "fit.ply"
+    r = _run("register", str(scan), "-o", str(out), "--report", str(tmp_path / "r.json"), "--png", str(tmp_path / "r.png"), "-q")
+    assert r.returncode == 0, r.stderr
+    assert scan.read_bytes() == before
+    fit = trimesh.load(out, process=False)
+    assert len(fit.vertices) == 13718
+    gt = np.load(synth_case / "gt.npy")
+    v2v = np.linalg.norm(np.asarray(fit.vertices) - gt, axis=1).mean() * 1000
+    assert v2v < 25.0, v2v
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert {"prepare", "prealign", "nicp", "total"} <= set(rep["timings_s"])
+    assert (tmp_path / "r.png").stat().st_size > 10_000
+
+
+def test_cli_landmarks(synth_case, tmp_path):
+    out = tmp_path / "fit.npy"
+    r = _run("register", str(synth_case / "scan.ply"), "-o", str(out), "--landmarks", str(synth_case / "landmarks.json"), "-q")
+    assert r.returncode == 0, r.stderr
+    assert np.load(out).shape == (13718, 3)
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["register", "NOPE.ply", "-o", "{tmp}/o.ply"],
+        ["register", "{scan}", "-o", "{tmp}/o.xyz"],
+        ["register", "{scan}", "-o", "{scan}"],
+        ["register", "{scan}", "-o", "{tmp}/o.ply", "--landmarks", "{tmp}/missing.json"],
+        ["register", "{scan}", "-o", "{tmp}/o.ply", "--units", "furlong"],
+        ["register", "{scan}", "-o", "{tmp}/o.ply", "--template", "{tmp}/none.obj"],
+        ["synth", "{tmp}/s", "--pose", "sideways"],
+    ],
+)
+def test_cli_bad_input(synth_case, tmp_path, args):
+    scan = synth_case / "scan.ply"
+    before = scan.read_bytes()
+    argv = [a.format(tmp=tmp_path, scan=scan) for a in args]
+    r = _run(*argv)
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "Traceback" not in r.stderr
+    assert not (tmp_path / "o.ply").exists()
+    assert scan.read_bytes() == before
