@@ -46,6 +46,19 @@ def yaw_matrix(deg: float) -> np.ndarray:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
 
 
+def two_way_matches(x, tgt, tgt_tree, keep: float = 0.9):
+    """Trimmed closest points both ways between x (S, 3) and tgt (T, 3).
+
+    Returns (fwd, rev): fwd = (kept x indices, their tgt indices, distances (S,)),
+    rev = (kept tgt indices, their x indices).
+    """
+    d1, j1 = tgt_tree.query(x)
+    d2, j2 = cKDTree(x).query(tgt)
+    k1 = np.flatnonzero(d1 <= np.quantile(d1, keep))
+    k2 = np.flatnonzero(d2 <= np.quantile(d2, keep))
+    return (k1, j1[k1], d1), (k2, j2[k2])
+
+
 def icp_similarity(src, tgt, tgt_tree, init: Similarity, iters: int = 20, scale_range=(0.4, 1.8), src_tree=None):
     """Symmetric, trimmed similarity ICP from ``init``. Returns (Similarity, score).
 
@@ -53,13 +66,9 @@ def icp_similarity(src, tgt, tgt_tree, init: Similarity, iters: int = 20, scale_
     """
     sim = init
     for _ in range(iters):
-        x = sim.apply(src)
-        d1, j1 = tgt_tree.query(x)
-        d2, j2 = cKDTree(x).query(tgt)
-        k1 = d1 <= np.quantile(d1, 0.9)
-        k2 = d2 <= np.quantile(d2, 0.9)
-        a = np.vstack([src[k1], src[j2[k2]]])
-        b = np.vstack([tgt[j1[k1]], tgt[k2]])
+        (f_src, f_tgt, _), (r_tgt, r_src) = two_way_matches(sim.apply(src), tgt, tgt_tree)
+        a = np.vstack([src[f_src], src[r_src]])
+        b = np.vstack([tgt[f_tgt], tgt[r_tgt]])
         new = umeyama(a, b)
         new.scale = float(np.clip(new.scale, *scale_range))
         new.translation = b.mean(0) - new.scale * new.rotation @ a.mean(0)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from meshreg.align import Similarity, umeyama
+from meshreg.align import Similarity, two_way_matches, umeyama
 
 
 def fit_phenotype(target_points: np.ndarray, target_normals: np.ndarray, sim: Similarity, iters: int = 10, n_vertices: int = 3000,
@@ -46,32 +46,25 @@ def fit_phenotype(target_points: np.ndarray, target_normals: np.ndarray, sim: Si
         verts = body.pose_bodies(batch, None if pose is None else pose.repeat(7, 1, 1, 1))[:, sub]  # (7, S, 3)
         base = verts[0]
         jac = (verts[1:] - base[None]) / step[:, None, None]  # (6, S, 3)
-        x = sim.apply(base)
-        d1, j1 = tree.query(x)
-        d2, j2 = cKDTree(x).query(tgt)
-        k1 = d1 <= np.quantile(d1, 0.9)
-        k2 = d2 <= np.quantile(d2, 0.9)
+        (f_src, f_tgt, d1), (r_tgt, r_src) = two_way_matches(sim.apply(base), tgt, tree)
         # similarity from the current body
-        src = np.vstack([base[k1], base[j2[k2]]])
-        dst = np.vstack([tgt[j1[k1]], tgt[k2]])
-        sim = umeyama(src, dst, with_scale=free_scale)
+        sim = umeyama(np.vstack([base[f_src], base[r_src]]), np.vstack([tgt[f_tgt], tgt[r_tgt]]), with_scale=free_scale)
         x = sim.apply(base)
         # Gauss-Newton on phenotype: residual r = q - x, model x + s R J delta
         jw = sim.scale * np.einsum("ij,ksj->ksi", sim.rotation, jac)  # (6, S, 3)
         # forward matches point-to-plane (fast convergence), reverse matches point-to-point
-        f = np.flatnonzero(k1)
-        n = tnrm[j1[f]]
-        r_f = np.einsum("kd,kd->k", tgt[j1[f]] - x[f], n)
-        a_f = np.einsum("jkd,kd->kj", jw[:, f], n)  # (K, 6)
-        rv = j2[k2]
-        r_r = (tgt[k2] - x[rv]).ravel() * 0.5
+        n = tnrm[f_tgt]
+        r_f = np.einsum("kd,kd->k", tgt[f_tgt] - x[f_src], n)
+        a_f = np.einsum("jkd,kd->kj", jw[:, f_src], n)  # (K, 6)
+        rv = r_src
+        r_r = (tgt[r_tgt] - x[rv]).ravel() * 0.5
         a_r = jw[:, rv].reshape(6, -1).T * 0.5
         a = np.vstack([a_f, a_r])
         r = np.r_[r_f, r_r]
         lhs = a.T @ a + ridge * len(r) * np.eye(6) * 1e-2
         delta = np.linalg.solve(lhs, a.T @ r)
         ph = np.clip(ph + np.clip(delta, -0.3, 0.3), 0.0, 1.0)
-        history.append({"iter": it, "trimmed_mean_distance": float(d1[k1].mean()), "phenotype": ph.round(4).tolist()})
+        history.append({"iter": it, "trimmed_mean_distance": float(d1[f_src].mean()), "phenotype": ph.round(4).tolist()})
     verts = body.pose_bodies(ph[None], pose)[0]
     labels = list(body.anny_model().phenotype_labels)
     return verts, sim, {"phenotype": dict(zip(labels, ph.round(4).tolist())), "history": history}

@@ -1,0 +1,63 @@
+"""Synthetic ground truth: poses within limits, scans consistent with gt, families."""
+import numpy as np
+import pytest
+
+from meshreg import poses, synth
+
+
+def test_pose_sampler_within_limits(rng):
+    for w in (0.0, 0.35, 1.0):
+        for _ in range(20):
+            a = poses.sample_pose_angles(rng, w)
+            assert poses.within_limits(a)
+    assert all(np.allclose(v, 0) for v in poses.sample_pose_angles(rng, 0.0).values())
+
+
+def test_body_case_gt_lies_on_scan(anny):
+    from scipy.spatial import cKDTree
+
+    case = synth.body_case(5, synth.SynthOptions(kind="points", n_points=20000, noise_mm=0.0, wideness=0.35, units="mm", yaw_deg=None, offset_m=0.3))
+    assert case.gt.shape == (13718, 3)
+    d, _ = cKDTree(case.scan.points).query(case.gt)
+    assert np.median(d) < 10.0  # mm: gt vertices sit on the sampled surface
+    assert 1000 < np.ptp(case.gt[:, 2]) < 2300  # a human height in mm
+
+
+def test_partial_scan_is_one_sided(anny):
+    full = synth.body_case(6, synth.SynthOptions(kind="points", n_points=20000))
+    part = synth.body_case(6, synth.SynthOptions(kind="partial", n_points=20000))
+    assert len(part.scan.points) < len(full.scan.points)
+    np.testing.assert_allclose(part.gt, full.gt)
+
+
+def test_remeshed_has_other_topology(anny):
+    case = synth.body_case(7, synth.SynthOptions(kind="mesh"))
+    assert case.scan.is_mesh and len(case.scan.points) != 13718
+
+
+def test_clutter_and_landmarks(anny):
+    case = synth.body_case(8, synth.SynthOptions(kind="points", n_points=10000, floor=True, stray=100, n_landmarks=24))
+    assert len(case.scan.points) > 10000 + 100
+    assert len(case.landmarks) == 24
+    idx = np.array([l["vertex"] for l in case.landmarks])
+    pts = np.array([l["point"] for l in case.landmarks])
+    assert np.linalg.norm(pts - case.gt[idx], axis=1).max() < 0.03
+
+
+def test_cleaning_removes_floor_and_stray(anny):
+    from meshreg.prepare import make_frame, prepare_target
+
+    case = synth.body_case(9, synth.SynthOptions(kind="points", n_points=20000, floor=True, stray=200))
+    tg = prepare_target(case.scan, make_frame(case.scan))
+    assert tg.removed["floor"] > 5000
+    assert tg.removed["stray"] >= 150
+    assert tg.points[:, 2].min() > case.gt[:, 2].min() - 0.005
+
+
+def test_families():
+    v, f = synth.ellipsoid((0.29, 0.12, 0.12))
+    np.testing.assert_allclose(np.ptp(v, axis=0) / 2, [0.29, 0.12, 0.12], rtol=1e-6)
+    mv, mf = synth.metaballs(0)
+    assert len(mv) > 100 and mf.shape[1] == 3
+    c = synth.ellipsoid_case(0)
+    assert c.gt.shape == v.shape
