@@ -36,7 +36,8 @@ class NicpOptions:
     distance_factor: float = 3.0  # ... and at most this times the median match distance
     max_normal_angle_deg: float = 60.0
     reverse_weight: float = 0.5  # weight of target->template matches (0: off)
-    landmark_weight: float = 3.0  # beta at the first stiffness; falls with alpha
+    landmark_weight: float = 3.0  # beta at the first stiffness
+    landmark_decay: bool = False  # True: beta falls with alpha (Amberg); measured worse on posed bodies
     point_to_plane_from: int = 3  # stiffness level from which matches slide on the tangent plane
     working_vertices: int = 3500  # decimate larger templates for the solve
     refine_full: int = 1  # final iterations at full resolution
@@ -138,7 +139,8 @@ class NicpSolver:
         history = []
         schedule = list(opts.stiffness if levels is None else levels)
         for level, alpha in enumerate(schedule):
-            beta = opts.landmark_weight * alpha / schedule[0] if landmarks is not None else 0.0
+            decay = alpha / schedule[0] if opts.landmark_decay else 1.0
+            beta = opts.landmark_weight * decay if landmarks is not None else 0.0
             for inner in range(opts.max_inner):
                 t0 = time.perf_counter()
                 pos = apply_affines(v, x_aff)
