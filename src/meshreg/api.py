@@ -51,7 +51,7 @@ def register(
         tmpl = load_template("anny")
         frame = prepare.make_frame(scan, units, up, expected_size_m=tmpl.size)
     else:
-        frame = prepare.make_frame(scan, units, up, expected_size_m=1.0) if False else prepare.Frame(
+        frame = prepare.Frame(
             scale=prepare.UNIT_SCALE[units] if units in prepare.UNIT_SCALE else _bad_units(units),
             rotation=prepare.up_rotation(up), units=units, up=up)
         tmpl = load_template(template, frame)
