@@ -41,24 +41,18 @@ def register(
     timings["load_scan"] = time.perf_counter() - t0
 
     t = time.perf_counter()
-    generic = not (isinstance(template, Template) and template.name == "anny") and str(getattr(template, "name", template)) != "anny"
-    if generic and units == "auto":
-        units = "m"  # a mesh-file template shares the scan's units
-    if isinstance(template, Template):
-        tmpl = template
-        frame = prepare.make_frame(scan, units, up, expected_size_m=tmpl.size)
-    elif str(template) == "anny":
-        tmpl = load_template("anny")
-        frame = prepare.make_frame(scan, units, up, expected_size_m=tmpl.size)
-    else:
-        frame = prepare.Frame(
-            scale=prepare.UNIT_SCALE[units] if units in prepare.UNIT_SCALE else _bad_units(units),
-            rotation=prepare.up_rotation(up), units=units, up=up)
+    is_anny = (isinstance(template, Template) and template.name == "anny") or str(template) == "anny"
+    if isinstance(template, Template) or is_anny:
+        tmpl = template if isinstance(template, Template) else load_template("anny")
+        # a Template object is canonical; a generic one shares the scan's units unless told
+        frame = prepare.make_frame(scan, units if is_anny or units != "auto" else "m", up, expected_size_m=tmpl.size)
+    else:  # a mesh file in the scan's units and frame
+        frame = prepare.frame_for("m" if units == "auto" else units, up)
         tmpl = load_template(template, frame)
     timings["template"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    target = prepare.prepare_target(scan, frame, remove_floor=not generic, rng=np.random.default_rng(seed))
+    target = prepare.prepare_target(scan, frame, remove_floor=is_anny, rng=np.random.default_rng(seed))
     timings["prepare"] = time.perf_counter() - t
 
     lm = None
@@ -115,16 +109,12 @@ def register(
     )
 
 
-def _bad_units(units):
-    raise MeshregError(f"--units must be one of auto, m, cm, mm; got '{units}'")
-
-
 def run_nicp(tmpl: Template, target, sim, opts, lm, progress=False):
     """Coarse NICP on the working template, affines carried to full resolution, full refine.
 
     Returns canonical vertices (V, 3), confidence (V,), match index into target (V,), history.
     """
-    from meshreg.methods.nicp import NicpSolver, NicpTarget, apply_affines
+    from meshreg.methods.nicp import NicpTarget, apply_affines, closest_matches
 
     coarse = tmpl.coarse(opts.working_vertices)
     size = tmpl.size * sim.scale
@@ -152,24 +142,12 @@ def run_nicp(tmpl: Template, target, sim, opts, lm, progress=False):
         for h in h2:
             h["full_resolution"] = True
         history += h2
-        solver = full
     pos = apply_affines(fv, x_full)
-    full_solver = solver if len(coarse.vertices) == len(tmpl.vertices) or opts.refine_full > 0 else None
-    faces = tmpl.faces
-    w, dist, match = _final_match(pos, faces, tgt, opts)
-    sigma = 0.01 / size * 1.0
-    conf = np.where(match >= 0, np.exp(-((dist / sigma) ** 2)), 0.0)
+    ok, dist, j, _ = closest_matches(pos, tmpl.faces, tgt, opts, adaptive=False)
+    match = np.where(ok, j, -1)
+    sigma = 0.01 / size  # 1 cm, in normalised units
+    conf = np.where(ok, np.exp(-((dist / sigma) ** 2)), 0.0)
     return pos * size + centre, conf, match, history
-
-
-def _final_match(pos, faces, tgt, opts):
-    from meshreg import geometry
-
-    dist, j = tgt.tree.query(pos)
-    nx = geometry.vertex_normals(pos, faces)
-    cos = np.einsum("vd,vd->v", nx, tgt.normals[j])
-    ok = (dist < opts.max_distance) & ~tgt.border[j] & (cos > np.cos(np.deg2rad(opts.max_normal_angle_deg)))
-    return ok, dist, np.where(ok, j, -1)
 
 
 def _cached_solver(obj, vertices, gamma):

@@ -87,9 +87,8 @@ def main(argv=None) -> int:
 
 
 def _check_outputs(inputs, outputs):
-    """Refuse an output that is an input, or two outputs on one path; check extensions."""
+    """Refuse an output that is an input, or two outputs on one path, before any work."""
     from meshreg.errors import MeshregError
-    from meshreg.scan import MESH_FORMATS
 
     seen = set()
     for o in outputs:
@@ -163,11 +162,8 @@ def _pose_wideness(text: str) -> float:
 
 
 def cmd_synth(args) -> int:
-    import numpy as np
-
     from meshreg import synth
     from meshreg.errors import MeshregError
-    from meshreg.io_utils import save_json, save_npy
     from meshreg.scan import Scan, save_scan
 
     yaw = None if args.yaw == "random" else _float(args.yaw, "--yaw")
@@ -214,8 +210,6 @@ def cmd_bench(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    import numpy as np
-
     from meshreg import body, metrics, synth
     from meshreg.api import register
     from meshreg.io_utils import save_json

@@ -83,17 +83,24 @@ def detect_units(points: np.ndarray, expected_size_m: float = 1.7) -> str:
     return best
 
 
-def make_frame(scan: Scan, units: str = "auto", up: str = "z", expected_size_m: float = 1.7) -> Frame:
-    if units == "auto":
-        units = detect_units(scan.points, expected_size_m)
+def frame_for(units: str, up: str) -> Frame:
+    """A Frame for explicit units (m, cm, mm) and up axis; rejects anything else."""
     if units not in UNIT_SCALE:
         raise MeshregError(f"--units must be one of auto, m, cm, mm; got '{units}'")
+    return Frame(scale=UNIT_SCALE[units], rotation=up_rotation(up), units=units, up=up)
+
+
+def make_frame(scan: Scan, units: str = "auto", up: str = "z", expected_size_m: float = 1.7) -> Frame:
+    """The scan's Frame; ``auto`` units from its size, which must be plausible for the template."""
+    if units == "auto":
+        units = detect_units(scan.points, expected_size_m)
+    frame = frame_for(units, up)
     size = float(np.ptp(scan.points, axis=0).max()) * UNIT_SCALE[units]
     if not (expected_size_m / 50 <= size <= expected_size_m * 50):
         raise MeshregError(
             f"scan is {size:g} m across in {units}, absurd for a {expected_size_m:.2f} m template; check --units"
         )
-    return Frame(scale=UNIT_SCALE[units], rotation=up_rotation(up), units=units, up=up)
+    return frame
 
 
 def prepare_target(
@@ -154,8 +161,7 @@ def _voxel_for(pts: np.ndarray, count: int) -> float:
 
 def _mesh_samples(pts, faces, count, rng):
     """Mesh scan -> surface samples with face normals and border flags."""
-    vnorm_ok = np.ptp(pts[faces], axis=1).max(axis=1) > 0
-    faces = faces[vnorm_ok]
+    faces = faces[np.ptp(pts[faces], axis=1).max(axis=1) > 0]  # drop faces collapsed to a point
     if len(faces) == 0:
         raise MeshregError("the mesh has only degenerate faces")
     n = max(count, 1)

@@ -59,7 +59,9 @@ def validate(scan: Scan) -> None:
             raise MeshregError(f"{name}: expected triangle faces (M, 3), got {tuple(f.shape)}")
         if f.min() < 0 or f.max() >= len(p):
             raise MeshregError(f"{name}: faces index vertices that do not exist (max index {int(f.max())}, {len(p)} vertices)")
-    n_unique = len(np.unique(p.round(9), axis=0)) if len(p) < 5_000_000 else len(p)
+    n_unique = len(np.unique(p[: 10 * MIN_POINTS].round(9), axis=0))
+    if n_unique < MIN_POINTS and len(p) > 10 * MIN_POINTS:  # the prefix was not enough: count all
+        n_unique = len(np.unique(p.round(9), axis=0))
     if n_unique < MIN_POINTS and not (scan.faces is not None and len(scan.faces) and n_unique >= 4):
         raise MeshregError(f"{name}: only {n_unique} distinct points; at least {MIN_POINTS} are needed")
     extent = np.ptp(p, axis=0)

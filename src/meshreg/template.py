@@ -41,11 +41,9 @@ class Template:
     def with_vertices(self, vertices: np.ndarray) -> "Template":
         """The same topology with new vertex positions (V, 3), sharing topology caches."""
         new = Template(np.asarray(vertices, np.float64), self.faces, self.name, self.parts, self.part_names)
-        for key in ("edges", "_coarse", "_solvers"):
-            if key in self.__dict__:
-                new.__dict__[key] = self.__dict__.setdefault(key, {}) if key != "edges" else self.__dict__[key]
-            elif key != "edges":
-                new.__dict__[key] = self.__dict__.setdefault(key, {})
+        new.__dict__["edges"] = self.edges
+        for key in ("_coarse", "_solvers"):
+            new.__dict__[key] = self.__dict__.setdefault(key, {})
         return new
 
     def coarse(self, n_vertices: int) -> "CoarseTemplate":

@@ -92,6 +92,30 @@ def identity_affines(n_vertices: int) -> np.ndarray:
     return np.tile(np.r_[np.eye(3), np.zeros((1, 3))], (n_vertices, 1))
 
 
+def match_radius(dist: np.ndarray, opts: NicpOptions, adaptive: bool = True) -> float:
+    """Largest trusted match distance: ``max_distance``, and if ``adaptive`` at most
+    ``distance_factor`` times the median of the current distances (V,)."""
+    if not adaptive:
+        return opts.max_distance
+    return min(opts.max_distance, opts.distance_factor * max(np.median(dist), 1e-3))
+
+
+def closest_matches(x, faces, target: NicpTarget, opts: NicpOptions, adaptive: bool = True):
+    """Closest target point of each vertex x (V, 3) and whether to trust it.
+
+    A match is rejected when farther than ``max_distance`` (and, if ``adaptive``, than
+    ``distance_factor`` times the median match distance), when it lies on the target's
+    border, or when the normals differ by more than ``max_normal_angle_deg``.
+    Returns ok (V,) bool, distance (V,), target index (V,), vertex normals (V, 3).
+    """
+    dist, j = target.tree.query(x)
+    nx = geometry.vertex_normals(x, faces)
+    cos = np.einsum("vd,vd->v", nx, target.normals[j])
+    dmax = match_radius(dist, opts, adaptive)
+    ok = (dist < dmax) & ~target.border[j] & (cos > np.cos(np.deg2rad(opts.max_normal_angle_deg)))
+    return ok, dist, j, nx
+
+
 class NicpSolver:
     """Topology-fixed state of NICP for one (working) template: the stiffness pattern."""
 
@@ -104,11 +128,8 @@ class NicpSolver:
 
     def match(self, x, target: NicpTarget, opts: NicpOptions, plane: bool):
         """Weights (V,), targets (V, 3), match index (V,), distance (V,) for positions x (V, 3)."""
-        dist, j = target.tree.query(x)
-        nx = geometry.vertex_normals(x, self.faces)
-        cos = np.einsum("vd,vd->v", nx, target.normals[j])
-        dmax = min(opts.max_distance, opts.distance_factor * max(np.median(dist), 1e-3))
-        ok = (dist < dmax) & ~target.border[j] & (cos > np.cos(np.deg2rad(opts.max_normal_angle_deg)))
+        ok, dist, j, nx = closest_matches(x, self.faces, target, opts, adaptive=True)
+        dmax = match_radius(dist, opts)
         u = target.points[j].copy()
         if plane:
             n = target.normals[j]

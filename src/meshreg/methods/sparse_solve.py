@@ -27,21 +27,15 @@ class FixedPatternSystem:
         self.indptr = pattern.indptr.astype(np.int32)
         self.indices = pattern.indices.astype(np.int32)
         self.n = n
-        self.s_data = self._scatter(s, pattern)
-        # position of each block entry (vertex k, r, c) in pattern.data
+        # lookup[r, c] = 1 + position of entry (r, c) in the pattern's data array
         lookup = sp.csc_matrix((np.arange(1, pattern.nnz + 1, dtype=np.float64), pattern.indices, pattern.indptr), shape=(n, n))
+        mc = s.tocoo()
+        self.s_data = np.zeros(pattern.nnz)
+        np.add.at(self.s_data, np.asarray(lookup[mc.row, mc.col]).ravel().astype(np.int64) - 1, mc.data)
+        # position of each block entry (vertex k, r, c) in the pattern's data array
         rows = (np.arange(n_vertices)[:, None, None] * 4 + np.arange(4)[None, :, None]).repeat(4, axis=2)
         cols = (np.arange(n_vertices)[:, None, None] * 4 + np.arange(4)[None, None, :]).repeat(4, axis=1)
         self.block_pos = (np.asarray(lookup[rows.ravel(), cols.ravel()]).ravel() - 1).astype(np.int64)
-
-    @staticmethod
-    def _scatter(m, pattern):
-        lookup = sp.csc_matrix((np.arange(1, pattern.nnz + 1, dtype=np.float64), pattern.indices, pattern.indptr), shape=pattern.shape)
-        mc = m.tocoo()
-        pos = np.asarray(lookup[mc.row, mc.col]).ravel().astype(np.int64) - 1
-        data = np.zeros(pattern.nnz)
-        np.add.at(data, pos, mc.data)
-        return data
 
     def solve(self, alpha2: float, blocks: np.ndarray, rhs: np.ndarray) -> np.ndarray:
         """Solve (alpha2 S + blockdiag(blocks)) X = rhs. blocks: (V, 4, 4); rhs: (4V, 3)."""
