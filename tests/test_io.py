@@ -144,3 +144,15 @@ def test_landmark_file_errors(tmp_path):
     ok.write_text(json.dumps([{"vertex": 3, "point": [0.1, 0.2, 0.3]}]))
     idx, pts = load_landmarks(ok, 100)
     assert idx.tolist() == [3] and pts.shape == (1, 3)
+
+
+def test_atomic_write_has_normal_permissions(tmp_path):
+    from meshreg.io_utils import save_json
+
+    old = os.umask(0o022)
+    try:
+        save_json(tmp_path / "r.json", {"a": 1})
+    finally:
+        os.umask(old)
+    assert (tmp_path / "r.json").stat().st_mode & 0o777 == 0o644
+    assert [p.name for p in tmp_path.iterdir()] == ["r.json"]  # no temporary file left
