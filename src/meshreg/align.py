@@ -94,6 +94,9 @@ def prealign(template_vertices, target_points, landmarks=None, n_yaw: int = 8, r
     src = template_vertices[rng.choice(len(template_vertices), min(2500, len(template_vertices)), replace=False)]
     tgt = target_points[rng.choice(len(target_points), min(4000, len(target_points)), replace=False)]
     tree = cKDTree(tgt)
+    # the facing search runs on a sparser half of both sets; the winner is refined on all of them
+    s_src, s_tgt = src[::2], tgt[::2]
+    s_tree = cKDTree(s_tgt)
     h_src = np.ptp(src[:, 2])
     h_tgt = np.ptp(tgt[:, 2])
     s0 = float(np.clip(h_tgt / h_src, 0.4, 1.8))
@@ -106,9 +109,9 @@ def prealign(template_vertices, target_points, landmarks=None, n_yaw: int = 8, r
             init = Similarity(s0, rot, t)
         else:  # a generic template in the scan's frame: centroids
             init = Similarity(1.0, rot, tgt.mean(0) - src.mean(0))
-        sim, score = icp_similarity(src, tgt, tree, init, iters=12)
+        sim, score = icp_similarity(s_src, s_tgt, s_tree, init, iters=10)
         results.append((score, yaw, sim))
     results.sort(key=lambda r: r[0])
     score, yaw, sim = results[0]
-    sim, score = icp_similarity(src, tgt, tree, sim, iters=15)
+    sim, score = icp_similarity(src, tgt, tree, sim, iters=10)
     return sim, {"mode": "yaw-search", "scores": {f"{r[1]:.0f}": round(r[0], 5) for r in results}, **sim.as_dict()}

@@ -77,7 +77,7 @@ def estimate_normals(points: np.ndarray, k: int = 16) -> np.ndarray:
     n = len(points)
     k = min(k, n)
     tree = cKDTree(points)
-    dist, nbr = tree.query(points, k=k)
+    dist, nbr = tree.query(points, k=k, workers=-1)
     local = points[nbr] - points[nbr].mean(axis=1, keepdims=True)  # (N, k, 3)
     cov = np.einsum("nki,nkj->nij", local, local)
     _, vecs = np.linalg.eigh(cov)
@@ -114,7 +114,7 @@ def border_points(points: np.ndarray, normals: np.ndarray, k: int = 30, threshol
     relative to their mean distance, exceeds ``threshold``.
     """
     tree = cKDTree(points)
-    dist, nbr = tree.query(points, k=min(k, len(points)))
+    dist, nbr = tree.query(points, k=min(k, len(points)), workers=-1)
     off = points[nbr].mean(axis=1) - points
     off -= np.einsum("nd,nd->n", off, normals)[:, None] * normals
     scale = dist[:, 1:].mean(axis=1) + 1e-12

@@ -207,7 +207,7 @@ def _stray_mask(pts: np.ndarray, keep: np.ndarray, size: float) -> np.ndarray:
     sub = idx if len(idx) <= 30000 else np.sort(np.random.default_rng(1).choice(idx, 30000, replace=False))
     p = pts[sub]
     tree = cKDTree(p)
-    d, _ = tree.query(p, k=2)
+    d, _ = tree.query(p, k=2, workers=-1)
     r = max(4.0 * np.median(d[:, 1]), 0.02 * size)
     pairs = tree.query_pairs(r, output_type="ndarray")
     g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(p), len(p)))
@@ -215,7 +215,7 @@ def _stray_mask(pts: np.ndarray, keep: np.ndarray, size: float) -> np.ndarray:
     sizes = np.bincount(labels)
     good = sizes[labels] >= max(0.02 * sizes.max(), 20)
     # every point takes the verdict of its nearest subsample point
-    dnn, nn = tree.query(pts[idx], k=1)
+    dnn, nn = tree.query(pts[idx], k=1, workers=-1)
     mask = np.zeros(len(pts), bool)
     mask[idx] = ~good[nn] | (dnn > r)
     return mask

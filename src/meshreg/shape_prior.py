@@ -16,8 +16,13 @@ from meshreg.align import Similarity, two_way_matches, umeyama
 
 
 def fit_phenotype(target_points: np.ndarray, target_normals: np.ndarray, sim: Similarity, iters: int = 10, n_vertices: int = 3000,
-                  ridge: float = 1e-3, pose=None, seed: int = 0, free_scale: bool = False):
+                  ridge: float = 1e-3, prior: float = 0.005, max_step: float = 0.15, pose=None, seed: int = 0, free_scale: bool = False):
     """Fit phenotype (6,) in [0, 1] and a similarity to target_points (N, 3), canonical frame.
+
+    Damped Gauss-Newton: a pull of weight ``prior`` (residuals in template-size units) toward
+    the mean phenotype, steps of at most ``max_step``, and the iterate with the lowest trimmed
+    distance is kept (Anny blends its phenotype targets piecewise linearly, with kinks at 0.5
+    that make plain Gauss-Newton oscillate).
 
     Returns (rest vertices (V, 3) of the fitted body, Similarity, info dict).
     """
@@ -36,7 +41,7 @@ def fit_phenotype(target_points: np.ndarray, target_normals: np.ndarray, sim: Si
     else:
         ph, sim = _grid_start(tgt, tree, sim, sub, pose)
     h = 0.02
-    history = []
+    history, best = [], None
     for it in range(iters):
         batch = np.vstack([ph, ph + h * np.eye(6)])
         batch[1:] = np.clip(batch[1:], 0.0, 1.0)
@@ -61,10 +66,16 @@ def fit_phenotype(target_points: np.ndarray, target_normals: np.ndarray, sim: Si
         a_r = jw[:, rv].reshape(6, -1).T * 0.5
         a = np.vstack([a_f, a_r])
         r = np.r_[r_f, r_r]
-        lhs = a.T @ a + ridge * len(r) * np.eye(6) * 1e-2
-        delta = np.linalg.solve(lhs, a.T @ r)
-        ph = np.clip(ph + np.clip(delta, -0.3, 0.3), 0.0, 1.0)
-        history.append({"iter": it, "trimmed_mean_distance": float(d1[f_src].mean()), "phenotype": ph.round(4).tolist()})
+        score = float(d1[f_src].mean())
+        if best is None or score < best[0]:
+            best = (score, ph.copy(), sim)
+        # prior: prior^2 |ph - 0.5|^2 per residual, in the same (metres-at-template-size) units
+        lam = (prior * sim.scale) ** 2 * len(r)
+        lhs = a.T @ a + (ridge * 1e-2 * len(r) + lam) * np.eye(6)
+        delta = np.linalg.solve(lhs, a.T @ r - lam * (ph - 0.5))
+        history.append({"iter": it, "trimmed_mean_distance": score, "phenotype": ph.round(4).tolist()})
+        ph = np.clip(ph + np.clip(delta, -max_step, max_step), 0.0, 1.0)
+    _, ph, sim = best
     verts = body.pose_bodies(ph[None], pose)[0]
     labels = list(body.anny_model().phenotype_labels)
     return verts, sim, {"phenotype": dict(zip(labels, ph.round(4).tolist())), "history": history}

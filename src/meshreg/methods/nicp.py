@@ -29,17 +29,19 @@ class NicpOptions:
     """Settings of optimal-step NICP (distances are fractions of the template size)."""
 
     stiffness: tuple = (50.0, 25.0, 12.0, 6.0, 3.0, 1.5, 0.8)  # decreasing alpha
-    max_inner: int = 6
+    max_inner: int = 3  # iterations per stiffness level (at most)
+    final_inner: int = 8  # ... and at the last level, which settles the fit
     tol: float = 2e-4  # RMS change of X that ends an inner loop
     gamma: float = 1.0  # weight of the translation column in G
-    max_distance: float = 0.06  # absolute cap on a match distance (fraction of size)
-    distance_factor: float = 3.0  # ... and at most this times the median match distance
+    max_distance: float = 0.2  # absolute cap on a match distance (fraction of size)
+    distance_factor: float = 5.0  # ... and at most this times the median match distance
     max_normal_angle_deg: float = 60.0
-    reverse_weight: float = 0.5  # weight of target->template matches (0: off)
+    reverse_weight: float = 0.1  # weight of target->template matches (0: off)
+    reverse_points: int = 12_000  # target points that search their closest vertex (a fixed subset)
     landmark_weight: float = 3.0  # beta at the first stiffness
     landmark_decay: bool = False  # True: beta falls with alpha (Amberg); measured worse on posed bodies
     point_to_plane_from: int = 3  # stiffness level from which matches slide on the tangent plane
-    working_vertices: int = 3500  # decimate larger templates for the solve
+    working_vertices: int = 2500  # decimate larger templates for the solve
     refine_full: int = 1  # final iterations at full resolution
     shape_prior: bool = True  # Anny template: fit the phenotype before NICP
     prior_free_scale: bool = True  # let a global scale absorb size in the phenotype fit
@@ -58,6 +60,14 @@ class NicpTarget:
 
     def __post_init__(self):
         self.tree = cKDTree(self.points)
+        self._subsets = {}
+
+    def subset(self, count: int) -> np.ndarray:
+        """Indices (<= count,) of an evenly spread, fixed subset of the points."""
+        if count not in self._subsets:
+            step = max(1, int(np.ceil(len(self.points) / count)))
+            self._subsets[count] = np.arange(0, len(self.points), step)
+        return self._subsets[count]
 
 
 def incidence(edges: np.ndarray, n_vertices: int) -> sp.csr_matrix:
@@ -136,11 +146,12 @@ class NicpSolver:
             u = x - np.einsum("vd,vd->v", x - u, n)[:, None] * n
         w = ok.astype(np.float64)
         if opts.reverse_weight > 0:
-            # every target point pulls its closest template vertex
-            dr, jr = cKDTree(x).query(target.points)
-            cr = np.einsum("nd,nd->n", nx[jr], target.normals)
-            okr = (dr < dmax) & (cr > np.cos(np.deg2rad(opts.max_normal_angle_deg))) & ~target.border
-            jr, pr = jr[okr], target.points[okr]
+            # every target point (of a fixed subset of at most reverse_points) pulls its closest vertex
+            sub = target.subset(opts.reverse_points)
+            dr, jr = cKDTree(x).query(target.points[sub], workers=-1)
+            cr = np.einsum("nd,nd->n", nx[jr], target.normals[sub])
+            okr = (dr < dmax) & (cr > np.cos(np.deg2rad(opts.max_normal_angle_deg))) & ~target.border[sub]
+            jr, pr = jr[okr], target.points[sub][okr]
             # normalise so the reverse term weighs about reverse_weight per vertex overall
             wr = opts.reverse_weight * len(x) / max(len(jr), 1)
             cnt = np.bincount(jr, minlength=len(x)) * wr
@@ -162,7 +173,8 @@ class NicpSolver:
         for level, alpha in enumerate(schedule):
             decay = alpha / schedule[0] if opts.landmark_decay else 1.0
             beta = opts.landmark_weight * decay if landmarks is not None else 0.0
-            for inner in range(opts.max_inner):
+            n_inner = opts.final_inner if level == len(schedule) - 1 and levels is None else opts.max_inner
+            for inner in range(n_inner):
                 t0 = time.perf_counter()
                 pos = apply_affines(v, x_aff)
                 plane = level >= opts.point_to_plane_from
