@@ -109,7 +109,7 @@ def prealign(template_vertices, target_points, landmarks=None, n_yaw: int = 8, r
             init = Similarity(s0, rot, t)
         else:  # a generic template in the scan's frame: centroids
             init = Similarity(1.0, rot, tgt.mean(0) - src.mean(0))
-        sim, score = icp_similarity(s_src, s_tgt, s_tree, init, iters=10)
+        sim, score = icp_similarity(s_src, s_tgt, s_tree, init, iters=6)
         results.append((score, yaw, sim))
     results.sort(key=lambda r: r[0])
     score, yaw, sim = results[0]

@@ -7,7 +7,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from meshreg import align, prepare
-from meshreg.errors import MeshregError
+from meshreg.errors import Deadline, MeshregError
 from meshreg.registration import Registration
 from meshreg.scan import Scan, load_scan
 from meshreg.template import Template, load_template
@@ -25,20 +25,24 @@ def register(
     options=None,
     progress: bool = False,
     seed: int = 0,
+    max_seconds: float | None = None,
 ) -> Registration:
     """Fit ``template`` to ``scan``; the result is in the scan's own units and frame.
 
     scan: a :class:`Scan` or a file path. template: ``"anny"``, a mesh path or a Template.
     landmarks: a JSON path, or (idx (L,), points (L, 3)) in the scan's units and frame.
     options: method options (:class:`~meshreg.methods.nicp.NicpOptions` for ``nicp``).
+    max_seconds: stop with a :class:`MeshregError` once this wall time is spent.
     """
     if method not in METHODS:
         raise MeshregError(f"unknown method '{method}'; choose one of {', '.join(METHODS)}")
     timings = {}
+    deadline = Deadline(max_seconds)
     t0 = time.perf_counter()
     if not isinstance(scan, Scan):
         scan = load_scan(scan)
     timings["load_scan"] = time.perf_counter() - t0
+    deadline.check("loading the scan")
 
     t = time.perf_counter()
     is_anny = (isinstance(template, Template) and template.name == "anny") or str(template) == "anny"
@@ -50,10 +54,12 @@ def register(
         frame = prepare.frame_for("m" if units == "auto" else units, up)
         tmpl = load_template(template, frame)
     timings["template"] = time.perf_counter() - t
+    deadline.check("template set-up")
 
     t = time.perf_counter()
     target = prepare.prepare_target(scan, frame, remove_floor=is_anny, rng=np.random.default_rng(seed))
     timings["prepare"] = time.perf_counter() - t
+    deadline.check("scan preparation")
 
     lm = None
     if landmarks is not None:
@@ -66,6 +72,7 @@ def register(
     sim, align_info = align.prealign(tmpl.vertices, target.points, lm, n_yaw=8 if tmpl.name == "anny" else 1,
                                      rng=np.random.default_rng(seed))
     timings["prealign"] = time.perf_counter() - t
+    deadline.check("pre-alignment")
     from meshreg.methods import nicp as nicp_mod
 
     opts = options or nicp_mod.NicpOptions()
@@ -77,9 +84,10 @@ def register(
         tmpl = tmpl.with_vertices(rest)
         align_info["shape_prior"] = prior_info
         timings["shape_prior"] = time.perf_counter() - t
+        deadline.check("the shape prior")
 
     t = time.perf_counter()
-    verts_c, conf, match, history = run_nicp(tmpl, target, sim, opts, lm, progress)
+    verts_c, conf, match, history = run_nicp(tmpl, target, sim, opts, lm, progress, deadline)
     timings["nicp"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -109,7 +117,7 @@ def register(
     )
 
 
-def run_nicp(tmpl: Template, target, sim, opts, lm, progress=False):
+def run_nicp(tmpl: Template, target, sim, opts, lm, progress=False, deadline=None):
     """Coarse NICP on the working template, affines carried to full resolution, full refine.
 
     Returns canonical vertices (V, 3), confidence (V,), match index into target (V,), history.
@@ -127,11 +135,19 @@ def run_nicp(tmpl: Template, target, sim, opts, lm, progress=False):
     if lm is not None:
         _, near = cKDTree(coarse.vertices_for(tmpl.vertices)).query(tmpl.vertices[lm[0]])
         lm_c = (near, norm(lm[1]))
-    bar = _progress_bar(len(opts.stiffness) * opts.max_inner, progress)
-    cb = (lambda level, inner, h: bar.update(1)) if bar else None
-    x_c, history = solver.run(tgt, opts, landmarks=lm_c, progress=cb)
-    if bar:
-        bar.close()
+    bar = _progress_bar((len(opts.stiffness) - 1) * opts.max_inner + opts.final_inner, progress)
+    deadline = deadline or Deadline()
+
+    def step(level, inner, h):
+        if bar:
+            bar.update(1)
+        deadline.check("NICP")
+
+    try:
+        x_c, history = solver.run(tgt, opts, landmarks=lm_c, progress=step)
+    finally:
+        if bar:
+            bar.close()
     fv = norm(sim.apply(tmpl.vertices))
     x_full = coarse.upsample(x_c.reshape(-1, 4, 3)).reshape(-1, 3)
     if opts.refine_full > 0 and len(coarse.vertices) < len(tmpl.vertices):

@@ -89,12 +89,21 @@ def run_peer(case, template_vertices, template_faces) -> dict:
     return out
 
 
+def _warm_up():
+    """One small registration first, so that no case pays the process's one-off costs (template
+    decimation, symbolic factorisation, lazy imports); `make demo` measures those."""
+    from meshreg.api import register
+
+    register(body_case(1, SynthOptions(kind="points", n_points=20_000)).scan)
+
+
 def run_bench(quick: bool = True, peer: bool = True, progress: bool = True, cases=None) -> dict:
     """Run the suite; returns {"cases": [...], "summary": {...}}."""
     from meshreg import body
     from meshreg.template import load_template
 
     tmpl = load_template("anny")
+    _warm_up()
     rows = []
     todo = suite(quick)
     if cases:

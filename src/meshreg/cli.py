@@ -33,6 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--units", default="auto", choices=["auto", "m", "cm", "mm"])
     r.add_argument("--up", default="z", choices=["z", "y", "x", "-z", "-y", "-x"])
     r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--max-seconds", type=float, default=None, help="stop cleanly (exit 2, nothing written) after this wall time")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
     s = sub.add_parser("synth", help="make a synthetic scan with ground truth")
@@ -105,17 +106,18 @@ def _check_outputs(inputs, outputs):
 
 def cmd_register(args) -> int:
     from meshreg.api import register
-    from meshreg.errors import MeshregError
-    from meshreg.scan import MESH_FORMATS, load_scan
+    from meshreg.errors import Deadline, MeshregError
+    from meshreg.scan import MESH_FORMATS
 
     _check_outputs([args.scan, args.landmarks, args.template], [args.out, args.report, args.png])
     ext = Path(args.out).suffix.lower()
     if ext not in MESH_FORMATS + (".npy",):
         raise MeshregError(f"--out must end in one of {', '.join(MESH_FORMATS + ('.npy',))}; got '{ext or '(none)'}'")
+    Deadline(args.max_seconds)  # validate before any work
     t0 = time.perf_counter()
-    scan = load_scan(args.scan)
-    reg = register(scan, template=args.template, method=args.method, landmarks=args.landmarks,
-                   units=args.units, up=args.up, progress=not args.quiet, seed=args.seed)
+    reg = register(args.scan, template=args.template, method=args.method, landmarks=args.landmarks,
+                   units=args.units, up=args.up, progress=not args.quiet, seed=args.seed,
+                   max_seconds=args.max_seconds)
     write_registration(reg, args.out, args.report, args.png, forbid=(args.scan,))
     wall = time.perf_counter() - t0
     if not args.quiet:

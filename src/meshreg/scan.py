@@ -59,7 +59,8 @@ def validate(scan: Scan) -> None:
             raise MeshregError(f"{name}: expected triangle faces (M, 3), got {tuple(f.shape)}")
         if f.min() < 0 or f.max() >= len(p):
             raise MeshregError(f"{name}: faces index vertices that do not exist (max index {int(f.max())}, {len(p)} vertices)")
-    n_unique = len(np.unique(p[: 10 * MIN_POINTS].round(9), axis=0))
+    with np.errstate(all="ignore"):
+        n_unique = len(np.unique(p[: 10 * MIN_POINTS].round(9), axis=0))
     if n_unique < MIN_POINTS and len(p) > 10 * MIN_POINTS:  # the prefix was not enough: count all
         n_unique = len(np.unique(p.round(9), axis=0))
     if n_unique < MIN_POINTS and not (scan.faces is not None and len(scan.faces) and n_unique >= 4):

@@ -30,7 +30,7 @@ class NicpOptions:
 
     stiffness: tuple = (50.0, 25.0, 12.0, 6.0, 3.0, 1.5, 0.8)  # decreasing alpha
     max_inner: int = 3  # iterations per stiffness level (at most)
-    final_inner: int = 8  # ... and at the last level, which settles the fit
+    final_inner: int = 5  # ... and at the last level, which settles the fit
     tol: float = 2e-4  # RMS change of X that ends an inner loop
     gamma: float = 1.0  # weight of the translation column in G
     max_distance: float = 0.2  # absolute cap on a match distance (fraction of size)
