@@ -235,3 +235,25 @@ def test_max_seconds_stops_cleanly(tmp_path, rng):
     rc, err = _cli(["register", str(scan), "-o", str(out), "--max-seconds", "0.05", "-q"])
     assert rc == 2 and "--max-seconds" in err and err.count("\n") == 1
     assert not out.exists()
+
+
+@pytest.mark.slow
+def test_five_million_points_within_4gb(tmp_path):
+    """A 5M-point scan is thinned automatically; the whole CLI process stays under 4 GB."""
+    import resource
+    import subprocess
+    import sys
+
+    from meshreg.synth import SynthOptions, body_case
+
+    case = body_case(21, SynthOptions(kind="points", n_points=5_000_000))
+    scan = tmp_path / "big.ply"
+    save_scan(scan, case.scan.points, case.scan.normals)
+    out = tmp_path / "fit.ply"
+    subprocess.run([sys.executable, "-m", "meshreg.cli", "register", str(scan), "-o", str(out), "-q"], check=True)
+    peak_gb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024**2
+    assert peak_gb < 4.0, peak_gb
+    import trimesh
+
+    fit = np.asarray(trimesh.load(out, process=False).vertices)
+    assert np.linalg.norm(fit - case.gt, axis=1).mean() < 0.012

@@ -92,7 +92,7 @@ def register(
 
     t = time.perf_counter()
     out = frame.to_scan(verts_c)
-    corr = _nearest_raw(scan, frame, verts_c, match)
+    corr = _nearest_raw(scan, frame, verts_c, match, target.kept_raw)
     timings["finish"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     return Registration(
@@ -177,10 +177,15 @@ def _cached_solver(obj, vertices, gamma):
     return solver
 
 
-def _nearest_raw(scan, frame, verts_c, match):
-    """(V,) index of each vertex's nearest raw scan point/vertex, -1 where unmatched."""
-    raw = frame.to_canonical(scan.points)
-    _, idx = cKDTree(raw).query(verts_c)
+def _nearest_raw(scan, frame, verts_c, match, kept=None):
+    """(V,) index of each vertex's nearest raw scan point/vertex, -1 where unmatched.
+
+    kept: (K,) raw indices to search among (the points that survived cleaning), or all.
+    """
+    pool = np.arange(len(scan.points)) if kept is None else kept
+    raw = frame.to_canonical(scan.points[pool])
+    _, near = cKDTree(raw).query(verts_c, workers=-1)
+    idx = pool[near]
     return np.where(match >= 0, idx, -1).astype(np.int64)
 
 

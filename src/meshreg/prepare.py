@@ -42,7 +42,8 @@ class Target:
     """A registration target in the canonical frame.
 
     points: (N, 3) metres; normals: (N, 3) unit, oriented; border: (N,) bool;
-    removed: how many raw points the cleaning dropped, by reason.
+    removed: how many raw points the cleaning dropped, by reason; kept_raw: (K,) indices of the
+    raw scan points that survived cleaning (point clouds; None for meshes, which are resampled).
     """
 
     points: np.ndarray
@@ -51,6 +52,7 @@ class Target:
     frame: Frame
     removed: dict
     n_raw: int
+    kept_raw: np.ndarray | None = None
 
 
 def up_rotation(up: str) -> np.ndarray:
@@ -107,20 +109,30 @@ def prepare_target(
     scan: Scan,
     frame: Frame,
     max_points: int = 40_000,
+    max_clean_points: int = 1_000_000,
     remove_floor: bool = True,
     remove_outliers: bool = True,
     rng: np.random.Generator | None = None,
 ) -> Target:
-    """Canonical frame, floor and stray-point removal, downsampling, normals and borders."""
+    """Canonical frame, floor and stray-point removal, downsampling, normals and borders.
+
+    Point clouds larger than ``max_clean_points`` are first thinned to a random subset of that
+    size (the surface stays far denser than the ``max_points`` the fit uses).
+    """
     rng = np.random.default_rng(0) if rng is None else rng
-    pts = frame.to_canonical(scan.points)
     removed = {}
-    if scan.is_mesh:
-        pts, normals, border = _mesh_samples(pts, scan.faces, max_points, rng)
-    else:
-        normals = None if scan.normals is None else geometry._normalise(frame.vectors_to_canonical(scan.normals))
-        border = None
     n_raw = len(scan.points)
+    raw_idx = None
+    if scan.is_mesh:
+        pts, normals, border = _mesh_samples(frame.to_canonical(scan.points), scan.faces, max_points, rng)
+    else:
+        raw_idx = np.arange(n_raw)
+        if n_raw > max_clean_points:
+            raw_idx = np.sort(rng.choice(n_raw, max_clean_points, replace=False))
+            removed["thinned"] = int(n_raw - max_clean_points)
+        pts = frame.to_canonical(scan.points[raw_idx])
+        normals = None if scan.normals is None else geometry._normalise(frame.vectors_to_canonical(scan.normals[raw_idx]))
+        border = None
     keep = np.ones(len(pts), dtype=bool)
     size = float(np.ptp(pts, axis=0).max())
     if remove_floor:
@@ -134,6 +146,7 @@ def prepare_target(
     pts = pts[keep]
     normals = None if normals is None else normals[keep]
     border = None if border is None else border[keep]
+    kept_raw = None if raw_idx is None else raw_idx[keep]
     if len(pts) < 50:
         raise MeshregError("fewer than 50 points are left after removing floor and stray points")
     if len(pts) > max_points:
@@ -148,7 +161,7 @@ def prepare_target(
         normals = geometry.estimate_normals(pts)
     if border is None:
         border = geometry.border_points(pts, normals)
-    return Target(points=pts, normals=normals, border=border, frame=frame, removed=removed, n_raw=n_raw)
+    return Target(points=pts, normals=normals, border=border, frame=frame, removed=removed, n_raw=n_raw, kept_raw=kept_raw)
 
 
 def _voxel_for(pts: np.ndarray, count: int) -> float:
