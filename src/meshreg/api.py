@@ -12,13 +12,14 @@ from meshreg.registration import Registration
 from meshreg.scan import Scan, load_scan
 from meshreg.template import Template, load_template
 
-METHODS = ("nicp",)
+METHODS = ("nicp", "lvd", "hybrid")
+LVD_LANDMARKS = 400  # LVD vertices (spread by FPS, confident ones) that steer NICP in the hybrid
 
 
 def register(
     scan: Scan | str,
     template: Template | str = "anny",
-    method: str = "nicp",
+    method: str | None = None,
     landmarks=None,
     units: str = "auto",
     up: str = "z",
@@ -29,12 +30,14 @@ def register(
 ) -> Registration:
     """Fit ``template`` to ``scan``; the result is in the scan's own units and frame.
 
+    method: ``nicp``, ``lvd`` or ``hybrid`` (LVD then NICP); default hybrid for the Anny
+    template and nicp for any other.
     scan: a :class:`Scan` or a file path. template: ``"anny"``, a mesh path or a Template.
     landmarks: a JSON path, or (idx (L,), points (L, 3)) in the scan's units and frame.
     options: method options (:class:`~meshreg.methods.nicp.NicpOptions` for ``nicp``).
     max_seconds: stop with a :class:`MeshregError` once this wall time is spent.
     """
-    if method not in METHODS:
+    if method is not None and method not in METHODS:
         raise MeshregError(f"unknown method '{method}'; choose one of {', '.join(METHODS)}")
     timings = {}
     deadline = Deadline(max_seconds)
@@ -68,14 +71,48 @@ def register(
         idx, pts = load_landmarks(landmarks, len(tmpl.vertices)) if isinstance(landmarks, (str, bytes)) or hasattr(landmarks, "__fspath__") else landmarks
         lm = (np.asarray(idx, np.int64), frame.to_canonical(np.asarray(pts, np.float64)))
 
-    t = time.perf_counter()
-    sim, align_info = align.prealign(tmpl.vertices, target.points, lm, n_yaw=8 if tmpl.name == "anny" else 1,
-                                     rng=np.random.default_rng(seed))
-    timings["prealign"] = time.perf_counter() - t
-    deadline.check("pre-alignment")
     from meshreg.methods import nicp as nicp_mod
 
     opts = options or nicp_mod.NicpOptions()
+    if method is None:  # the default: learned + classical on Anny, classical on any other template
+        method = "hybrid" if tmpl.name == "anny" else "nicp"
+    if method == "nicp":
+        fit = _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings)
+        return _finish(scan, frame, fit["template"], target, *fit["result"], method, fit["history"], timings,
+                       opts.as_dict(), fit["align"], t0, lm)
+
+    if tmpl.name != "anny":
+        raise MeshregError(f"--method {method} is trained for the anny template; use --method nicp with other templates")
+    from meshreg.methods.lvd.infer import load_model, predict
+
+    t = time.perf_counter()
+    lvd_verts, lvd_conf, lvd_info = predict(load_model(), target.points, tmpl)
+    timings["lvd"] = time.perf_counter() - t
+    deadline.check("LVD")
+    if method == "lvd":
+        return _finish(scan, frame, tmpl, target, lvd_verts, lvd_conf, None, method,
+                       [{"lvd_mean_step": m} for m in lvd_info["mean_step"]], timings, lvd_info, {"lvd": lvd_info}, t0, lm)
+    # hybrid: NICP steered by LVD's confident vertices (and the user's landmarks), and NICP alone
+    # (with the user's landmarks); the fit that explains the scan better (fit_score) wins
+    lm_lvd = _merge_landmarks(lm, *_lvd_landmarks(lvd_verts, lvd_conf))
+    fits = {"lvd_steered": _nicp_pipeline(tmpl, target, lm_lvd, opts, seed, progress, deadline, timings, "steered_"),
+            "nicp": _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings)}
+    scores = {k: fit_score(f["result"][0], target.points) for k, f in fits.items()}
+    best = min(scores, key=scores.get)
+    fit = fits[best]
+    align_info = {**fit["align"], "lvd": lvd_info, "hybrid_scores": scores, "hybrid_choice": best}
+    return _finish(scan, frame, fit["template"], target, *fit["result"], method, fit["history"], timings,
+                   opts.as_dict(), align_info, t0, fits[best]["landmarks"])
+
+
+def _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings, prefix=""):
+    """Pre-alignment, Anny shape prior, NICP. Returns a dict: template, result (verts, conf, match),
+    history, align info, landmarks used."""
+    t = time.perf_counter()
+    sim, align_info = align.prealign(tmpl.vertices, target.points, lm, n_yaw=8 if tmpl.name == "anny" else 1,
+                                     rng=np.random.default_rng(seed))
+    timings[prefix + "prealign"] = time.perf_counter() - t
+    deadline.check("pre-alignment")
     if opts.shape_prior and tmpl.name == "anny":
         from meshreg.shape_prior import fit_phenotype
 
@@ -83,15 +120,29 @@ def register(
         rest, sim, prior_info = fit_phenotype(target.points, target.normals, sim, seed=seed, free_scale=opts.prior_free_scale)
         tmpl = tmpl.with_vertices(rest)
         align_info["shape_prior"] = prior_info
-        timings["shape_prior"] = time.perf_counter() - t
+        timings[prefix + "shape_prior"] = time.perf_counter() - t
         deadline.check("the shape prior")
-
     t = time.perf_counter()
     verts_c, conf, match, history = run_nicp(tmpl, target, sim, opts, lm, progress, deadline)
-    timings["nicp"] = time.perf_counter() - t
+    timings[prefix + "nicp"] = time.perf_counter() - t
+    return {"template": tmpl, "result": (verts_c, conf, match), "history": history, "align": align_info, "landmarks": lm}
 
+
+def fit_score(vertices: np.ndarray, points: np.ndarray) -> float:
+    """How well a fit (V, 3) explains target points (N, 3): mean scan-to-fit distance plus the
+    mean of the closest 80% fit-to-scan distances (unseen parts of a partial scan are ignored)."""
+    d_sf, _ = cKDTree(vertices).query(points, workers=-1)
+    d_fs, _ = cKDTree(points).query(vertices, workers=-1)
+    return float(d_sf.mean() + np.sort(d_fs)[: int(0.8 * len(d_fs))].mean())
+
+
+def _finish(scan, frame, tmpl, target, verts_c, conf, match, method, history, timings, settings, align_info, t0, lm):
+    """The Registration record: vertices back in the scan's units and frame."""
     t = time.perf_counter()
     out = frame.to_scan(verts_c)
+    if match is None:  # a method without its own matches: nearest prepared point within 2 cm
+        d, j = cKDTree(target.points).query(verts_c, workers=-1)
+        match = np.where(d < 0.02, j, -1)
     corr = _nearest_raw(scan, frame, verts_c, match, target.kept_raw)
     timings["finish"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
@@ -103,7 +154,7 @@ def register(
         method=method,
         history=history,
         timings=timings,
-        settings=opts.as_dict(),
+        settings=settings,
         units=frame.units,
         info={
             "template": tmpl.name,
@@ -115,6 +166,23 @@ def register(
             "landmarks": 0 if lm is None else int(len(lm[0])),
         },
     )
+
+
+def _lvd_landmarks(verts, conf, count=LVD_LANDMARKS, min_conf=0.3):
+    """(idx (L,), points (L, 3)): confident LVD vertices from a fixed, evenly spread set."""
+    from meshreg.synth import landmark_vertices
+
+    idx = landmark_vertices(count)
+    idx = idx[conf[idx] > min_conf]
+    return idx, verts[idx]
+
+
+def _merge_landmarks(user, idx, pts):
+    """User landmarks (first, kept) and LVD landmarks on other vertices."""
+    if user is None:
+        return idx, pts
+    other = ~np.isin(idx, user[0])
+    return np.r_[user[0], idx[other]], np.vstack([user[1], pts[other]])
 
 
 def run_nicp(tmpl: Template, target, sim, opts, lm, progress=False, deadline=None):

@@ -41,7 +41,7 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def run_ours(case, method="nicp") -> dict:
+def run_ours(case, method="hybrid") -> dict:
     from meshreg import body
     from meshreg.api import register
 
@@ -89,21 +89,21 @@ def run_peer(case, template_vertices, template_faces) -> dict:
     return out
 
 
-def _warm_up():
+def _warm_up(method="hybrid"):
     """One small registration first, so that no case pays the process's one-off costs (template
     decimation, symbolic factorisation, lazy imports); `make demo` measures those."""
     from meshreg.api import register
 
-    register(body_case(1, SynthOptions(kind="points", n_points=20_000)).scan)
+    register(body_case(1, SynthOptions(kind="points", n_points=20_000)).scan, method=method)
 
 
-def run_bench(quick: bool = True, peer: bool = True, progress: bool = True, cases=None) -> dict:
+def run_bench(quick: bool = True, peer: bool = True, progress: bool = True, cases=None, method: str = "hybrid") -> dict:
     """Run the suite; returns {"cases": [...], "summary": {...}}."""
     from meshreg import body
     from meshreg.template import load_template
 
     tmpl = load_template("anny")
-    _warm_up()
+    _warm_up(method)
     rows = []
     todo = suite(quick)
     if cases:
@@ -118,7 +118,7 @@ def run_bench(quick: bool = True, peer: bool = True, progress: bool = True, case
         row = {"case": bc.name, "seed": bc.seed, "kind": bc.options.kind, "units": bc.options.units,
                "scan_points": int(len(case.scan.points))}
         try:
-            row["ours"] = run_ours(case)
+            row["ours"] = run_ours(case, method)
         except Exception as exc:
             row["ours"] = {"error": f"{type(exc).__name__}: {exc}", "trace": traceback.format_exc(limit=3)}
         if peer:
@@ -145,7 +145,7 @@ def run_bench(quick: bool = True, peer: bool = True, progress: bool = True, case
             ("error" in r["peer"]) or r["ours"].get("v2v_mean_mm", np.inf) < r["peer"].get("v2v_mean_mm", np.inf) for r in rows)
     import platform
 
-    return {"quick": quick, "peer": peer, "machine": {"cpus": __import__("os").cpu_count(), "python": platform.python_version()},
+    return {"quick": quick, "peer": peer, "method": method, "machine": {"cpus": __import__("os").cpu_count(), "python": platform.python_version()},
             "cases": rows, "summary": summary}
 
 

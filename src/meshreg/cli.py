@@ -25,7 +25,8 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("register", help="register a template to one scan")
     r.add_argument("scan")
     r.add_argument("-o", "--out", required=True, help="output mesh (.ply, .obj, .off, .stl, .glb, .npy)")
-    r.add_argument("--method", default="nicp", choices=["nicp"])
+    r.add_argument("--method", default=None, choices=["nicp", "lvd", "hybrid"],
+                   help="nicp (classical), lvd (learned), hybrid (lvd then nicp; the default with the anny template)")
     r.add_argument("--template", default="anny", help="'anny' (default) or a mesh file in the scan's units and frame")
     r.add_argument("--landmarks", help='JSON list of {"vertex": i, "point": [x, y, z]} in the scan\'s units and frame')
     r.add_argument("--report", help="JSON report: timings per stage, settings, pre-alignment")
@@ -58,6 +59,13 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", help="write results here")
     b.add_argument("--no-peer", action="store_true", help="skip trimesh's nricp_amberg")
     b.add_argument("--cases", nargs="*", help="only cases whose name starts with these")
+    b.add_argument("--method", default="hybrid", choices=["nicp", "lvd", "hybrid"])
+
+    t = sub.add_parser("train", help="train a learned method on synthetic Anny data")
+    t.add_argument("model", choices=["lvd"])
+    t.add_argument("--config", help="JSON of training settings (see meshreg.methods.lvd.train.TrainConfig)")
+    t.add_argument("--resume", action="store_true", help="continue from the checkpoint in the config's out folder")
+    t.add_argument("--export", help="after training, write the model as safetensors + model card here")
 
     d = sub.add_parser("demo", help="synthetic scan -> registration -> mesh, JSON and PNG")
     d.add_argument("--out", default="demo_out")
@@ -70,7 +78,8 @@ def main(argv=None) -> int:
 
     args = build_parser().parse_args(argv)
     try:
-        return {"register": cmd_register, "synth": cmd_synth, "bench": cmd_bench, "demo": cmd_demo}[args.command](args)
+        return {"register": cmd_register, "synth": cmd_synth, "bench": cmd_bench, "demo": cmd_demo,
+                "train": cmd_train}[args.command](args)
     except MeshregError as exc:
         sys.stderr.write(f"meshreg: error: {exc}\n")
         return 2
@@ -203,11 +212,24 @@ def cmd_bench(args) -> int:
     from meshreg.bench import format_table, run_bench
     from meshreg.io_utils import save_json
 
-    result = run_bench(quick=args.quick, peer=not args.no_peer, cases=args.cases)
+    result = run_bench(quick=args.quick, peer=not args.no_peer, cases=args.cases, method=args.method)
     print(format_table(result))
     print(json.dumps(result["summary"]))
     if args.json:
         save_json(args.json, result)
+    return 0
+
+
+def cmd_train(args) -> int:
+    from meshreg.methods.lvd.train import TrainConfig, export_weights, train
+
+    cfg = TrainConfig.from_file(args.config) if args.config else TrainConfig()
+    meta = train(cfg, resume=args.resume)
+    print(json.dumps({"steps": meta["step"], "seconds": round(meta["seconds"], 1),
+                      "final_loss": meta["losses"][-1][1] if meta["losses"] else None, "out": cfg.out}))
+    if args.export:
+        card = export_weights(Path(cfg.out) / "checkpoint.safetensors", args.export, {"name": "lvd_anny"})
+        print(f"wrote {args.export} (sha256 {card['sha256'][:12]}...)")
     return 0
 
 
@@ -233,7 +255,7 @@ def cmd_demo(args) -> int:
     report["accuracy"] = m
     save_json(out / "report.json", report)
     render_views(out / "registered.png", reg.vertices, reg.faces, err, vmax=30.0,
-                 title=f"meshreg nicp: V2V mean {m['v2v_mean_mm']:.1f} mm, {reg_s:.1f} s")
+                 title=f"meshreg {reg.method}: V2V mean {m['v2v_mean_mm']:.1f} mm, {reg_s:.1f} s")
     print(f"V2V mean {m['v2v_mean_mm']:.1f} mm (median {m['v2v_median_mm']:.1f}, p90 {m['v2v_p90_mm']:.1f}); "
           f"register {reg_s:.1f} s; wrote {out}/registered.ply, report.json, registered.png "
           f"({time.perf_counter() - t0:.0f} s in all)")

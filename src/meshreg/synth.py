@@ -6,6 +6,7 @@ frame, in template order, so any registration can be scored vertex by vertex.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from pathlib import Path
 
@@ -139,6 +140,7 @@ def _add_floor(pts, nrm, verts, rng, density=20000):
     return np.vstack([pts, fl]), (None if nrm is None else np.vstack([nrm, fn]))
 
 
+@functools.lru_cache(maxsize=8)
 def landmark_vertices(count: int = 24) -> np.ndarray:
     """Well-spread template vertex indices (farthest-point sampling, fixed start)."""
     from meshreg import body

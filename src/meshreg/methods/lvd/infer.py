@@ -1,0 +1,65 @@
+"""LVD inference: the shipped model, and the descent on a prepared target.
+
+The descent runs on the decimated working template (a few thousand points of the template surface,
+each with its own rest-position encoding), is carried to every vertex through the barycentric
+embedding, and finishes with a few full-resolution iterations.
+"""
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from meshreg.methods.lvd.model import LVD, LvdConfig, distance_grid, normalise
+
+WEIGHTS = Path(__file__).resolve().parents[2] / "models" / "lvd_anny.safetensors"
+
+
+@functools.lru_cache(maxsize=2)
+def load_model(path: str | None = None) -> LVD:
+    """The LVD model for the Anny template from a verified safetensors file (default: shipped)."""
+    from meshreg import body
+    from meshreg.weights import load_weights
+
+    tensors, card = load_weights(path or WEIGHTS)
+    model = LVD(body.rest_vertices(), LvdConfig(**card["model_config"]))
+    model.load_state_dict(tensors)
+    return model.eval()
+
+
+def predict(model: LVD, target_points: np.ndarray, template, working_vertices: int = 2500, full_iters: int = 3):
+    """LVD's fit of ``template`` (Anny, rest) to target points (N, 3) in canonical metres.
+
+    Returns vertices (V, 3) canonical metres, confidence (V,) in [0, 1], info dict.
+    """
+    cfg = model.cfg
+    pn, centre = normalise(target_points, cfg)
+    grid = torch.from_numpy(distance_grid(pn, cfg))[None]
+    with torch.no_grad():
+        vols = model.encoder(grid)
+        coarse = template.coarse(working_vertices)
+        rest_c = torch.as_tensor(coarse.vertices_for(template.vertices), dtype=torch.float32)
+        xc, _, hist = model.descend(vols, model.encode_rest(rest_c))
+        x0 = torch.as_tensor(coarse.upsample(xc.numpy()), dtype=torch.float32)
+        x, last, hist_f = model.descend(vols, model.rest_enc, x0=x0, iters=full_iters, tol=0.0)
+    verts = x.numpy().astype(np.float64) * cfg.extent + centre
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(target_points).query(verts, workers=-1)
+    step_m = last.numpy() * cfg.extent
+    conf = np.exp(-((d / 0.03) ** 2)) * np.exp(-((step_m / 0.01) ** 2))
+    return verts, conf, {"iterations": len(hist), "mean_step": hist + hist_f, "full_iterations": len(hist_f)}
+
+
+def reference_prediction(model: LVD, count: int = 16) -> np.ndarray:
+    """(count, 3) descent result for a fixed input (the template's own rest vertices as the scan),
+    recorded in the model card so a loaded model can be checked against it."""
+    from meshreg import body
+
+    pn, _ = normalise(body.rest_vertices(), model.cfg)
+    grid = torch.from_numpy(distance_grid(pn, model.cfg))[None]
+    with torch.no_grad():
+        x, _, _ = model.descend(model.encoder(grid), model.rest_enc[:count], iters=5, tol=0.0)
+    return x.numpy()

@@ -1,0 +1,200 @@
+"""Training LVD on synthetic Anny data: L1 on clipped steps, Adam, seeded, checkpoint/resume,
+progress bar, loss log (JSON) and loss plot (PNG).
+
+Checkpoints are safetensors (model and optimiser tensors) plus a JSON sidecar (step, losses,
+random state, configs), so a resumed run continues the same random stream.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from meshreg.methods.lvd.data import BodyPool, make_batch
+from meshreg.methods.lvd.model import LVD, LvdConfig
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    out: str = "runs/lvd"
+    steps: int = 20000
+    max_minutes: float = 0.0  # stop (and save) after this wall time; 0: no limit
+    batch: int = 8
+    n_query: int = 1024
+    lr: float = 1e-3
+    lr_final: float = 1e-4  # cosine decay to this over ``steps``
+    seed: int = 0
+    pool: int = 256  # posed bodies kept in memory
+    refresh_every: int = 4  # steps between swapping one batch of bodies
+    ckpt_every: int = 250
+    threads: int = 0  # torch threads; 0: torch's default
+    model: dict = dataclasses.field(default_factory=dict)  # LvdConfig overrides
+
+    @classmethod
+    def from_file(cls, path) -> "TrainConfig":
+        from meshreg.errors import MeshregError
+
+        try:
+            raw = json.loads(Path(path).read_text())
+        except (OSError, ValueError) as exc:
+            raise MeshregError(f"{path}: unreadable training config ({exc})") from None
+        unknown = set(raw) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise MeshregError(f"{path}: unknown training settings {', '.join(sorted(unknown))}")
+        return cls(**raw)
+
+
+def _lr(cfg: TrainConfig, step: int) -> float:
+    t = min(step / max(cfg.steps, 1), 1.0)
+    return cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + np.cos(np.pi * t))
+
+
+def _optimizer_tensors(opt: torch.optim.Adam, model: torch.nn.Module) -> dict:
+    out = {}
+    for name, p in model.named_parameters():
+        st = opt.state.get(p)
+        if st:
+            out[f"opt.{name}.exp_avg"] = st["exp_avg"]
+            out[f"opt.{name}.exp_avg_sq"] = st["exp_avg_sq"]
+            out[f"opt.{name}.step"] = torch.as_tensor(st["step"], dtype=torch.float64).reshape(1)
+    return out
+
+
+def _load_optimizer(opt, model, tensors):
+    for name, p in model.named_parameters():
+        if f"opt.{name}.exp_avg" in tensors:
+            opt.state[p] = {"exp_avg": tensors[f"opt.{name}.exp_avg"].clone(), "exp_avg_sq": tensors[f"opt.{name}.exp_avg_sq"].clone(),
+                            "step": torch.tensor(float(tensors[f"opt.{name}.step"][0]))}
+
+
+def save_checkpoint(path: Path, model, opt, meta: dict):
+    from safetensors.torch import save_file
+
+    from meshreg.io_utils import atomic_path, save_json
+
+    tensors = {f"model.{k}": v.detach().contiguous() for k, v in model.state_dict().items()}
+    tensors.update(_optimizer_tensors(opt, model))
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp))
+    save_json(path.with_suffix(".json"), meta)
+
+
+def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict:
+    """Train (or resume) into ``cfg.out``; returns the final meta dict (losses, timings)."""
+    from meshreg import body
+
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    mcfg = LvdConfig(**cfg.model)
+    model = LVD(body.rest_vertices(), mcfg)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    rng = np.random.default_rng(cfg.seed)
+    ckpt = out / "checkpoint.safetensors"
+    meta = {"step": 0, "losses": [], "seconds": 0.0, "train_config": dataclasses.asdict(cfg), "model_config": mcfg.as_dict()}
+    if resume and ckpt.exists():
+        from safetensors.torch import load_file
+
+        tensors = load_file(str(ckpt))
+        model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+        _load_optimizer(opt, model, tensors)
+        meta = json.loads(ckpt.with_suffix(".json").read_text())
+        meta.setdefault("resumed_at", []).append(meta["step"])
+        meta["train_config"] = dataclasses.asdict(cfg)
+        rng.bit_generator.state = meta["rng_state"]
+        torch.set_rng_state(torch.tensor(meta["torch_rng_state"], dtype=torch.uint8))
+    pool = BodyPool(cfg.pool, rng)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps, initial=meta["step"], desc="train lvd", unit="step")
+    t_start = time.perf_counter() - meta["seconds"]
+    t_session = time.perf_counter()
+    window = []
+
+    def checkpoint():
+        meta["seconds"] = time.perf_counter() - t_start
+        meta["rng_state"] = rng.bit_generator.state
+        meta["torch_rng_state"] = torch.get_rng_state().tolist()
+        save_checkpoint(ckpt, model, opt, meta)
+        plot_losses(meta["losses"], out / "loss.png")
+
+    while meta["step"] < cfg.steps:
+        step = meta["step"]
+        for g in opt.param_groups:
+            g["lr"] = _lr(cfg, step)
+        grid, q, vid, target = make_batch(pool, mcfg, rng, cfg.batch, cfg.n_query)
+        pred = model.step(model.encoder(grid), q, vid)
+        loss = (pred - target).abs().sum(-1).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        window.append(loss.item())
+        meta["step"] = step + 1
+        if step % cfg.refresh_every == 0:
+            pool.refresh()
+        if len(window) == 50 or meta["step"] == cfg.steps:
+            meta["losses"].append([meta["step"], float(np.mean(window))])
+            window = []
+        if bar:
+            bar.update(1)
+            bar.set_postfix_str(f"L1 {window[-1] if window else loss.item():.4f}")
+        over = cfg.max_minutes and (time.perf_counter() - t_session) > 60 * cfg.max_minutes
+        if meta["step"] % cfg.ckpt_every == 0 or meta["step"] == cfg.steps or over:
+            checkpoint()
+        if over:
+            break
+    if bar:
+        bar.close()
+    checkpoint()
+    return meta
+
+
+def plot_losses(losses, path):
+    if not losses:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from meshreg.io_utils import atomic_path
+
+    a = np.asarray(losses)
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(a[:, 0], a[:, 1])
+    ax.set_xlabel("step")
+    ax.set_ylabel("L1 of clipped steps (normalised)")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
+
+
+def export_weights(checkpoint: str | Path, out: str | Path, card: dict) -> dict:
+    """Model tensors of a training checkpoint -> a shipped safetensors file with its model card."""
+    from safetensors.torch import load_file
+
+    from meshreg.weights import save_weights
+
+    from meshreg import body
+    from meshreg.methods.lvd.infer import reference_prediction
+
+    checkpoint = Path(checkpoint)
+    tensors = {k[6:]: v for k, v in load_file(str(checkpoint)).items() if k.startswith("model.")}
+    meta = json.loads(checkpoint.with_suffix(".json").read_text())
+    model = LVD(body.rest_vertices(), LvdConfig(**meta["model_config"]))
+    model.load_state_dict(tensors)
+    card = {**card, "check": {"what": "reference_prediction(model, 16)", "values": reference_prediction(model.eval()).round(6).tolist()}}
+    card = {"model_config": meta["model_config"], "train_config": meta["train_config"], "steps": meta["step"],
+            "train_seconds": round(meta["seconds"], 1), "final_loss": meta["losses"][-1][1] if meta["losses"] else None, **card}
+    return save_weights(out, tensors, card)

@@ -1,0 +1,155 @@
+"""LVD: network shapes and gradients, the distance grid, training, shipped weights, descent."""
+import json
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.distance import cdist
+
+from meshreg.methods.lvd.model import LVD, LvdConfig, distance_grid, sample_features
+
+SMALL = LvdConfig(grid=16, channels=(4, 8), hidden=32, fourier=2, iters=4)
+
+
+def _rest(rng, n=50):
+    return rng.normal(size=(n, 3)) * [0.2, 0.1, 0.6]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_shapes_clip_and_finite_gradients(rng, dtype):
+    m = LVD(_rest(rng), SMALL).to(dtype)
+    grid = torch.rand(2, 3, 16, 16, 16, dtype=dtype)
+    vols = m.encoder(grid)
+    assert [tuple(v.shape) for v in vols] == [(2, 3, 16, 16, 16), (2, 4, 16, 16, 16), (2, 8, 8, 8, 8)]
+    q = torch.rand(2, 7, 3, dtype=dtype) * 2 - 1
+    q[0, 0] = torch.tensor([1.0, -1.0, 1.0])  # a corner of the grid
+    vid = torch.randint(0, 50, (2, 7))
+    out = m.step(vols, q.requires_grad_(True), vid)
+    assert out.shape == (2, 7, 3) and out.dtype == dtype
+    assert (out.norm(dim=-1) <= SMALL.clip + 1e-6).all()
+    out.sum().backward()
+    assert torch.isfinite(q.grad).all()
+    assert all(torch.isfinite(p.grad).all() for p in m.parameters() if p.grad is not None)
+
+
+def test_gradients_finite_on_degenerate_input(rng):
+    """An empty-looking grid (all ones: nothing nearby) and a zero step still give finite gradients."""
+    m = LVD(_rest(rng), SMALL)
+    for p in m.head.net[-1].parameters():
+        torch.nn.init.zeros_(p)  # the head outputs exactly 0: the clip's norm is 0
+    vols = m.encoder(torch.ones(1, 3, 16, 16, 16))
+    out = m.step(vols, torch.zeros(1, 3, 3), torch.zeros(1, 3, dtype=torch.long))
+    out.sum().backward()
+    assert all(torch.isfinite(p.grad).all() for p in m.parameters() if p.grad is not None)
+
+
+def test_trilinear_features_match_a_slow_reference(rng):
+    vol = torch.rand(1, 2, 4, 5, 6, dtype=torch.float64)  # (C, D=z, H=y, W=x)
+    q = torch.rand(1, 9, 3, dtype=torch.float64) * 1.6 - 0.8
+    got = sample_features([vol], q)[0]
+    for k, (x, y, z) in enumerate(q[0].tolist()):
+        # align_corners=False: index = ((coord + 1) * size - 1) / 2
+        ix, iy, iz = ((x + 1) * 6 - 1) / 2, ((y + 1) * 5 - 1) / 2, ((z + 1) * 4 - 1) / 2
+        ref = 0
+        for cz in (0, 1):
+            for cy in (0, 1):
+                for cx in (0, 1):
+                    jz, jy, jx = int(np.floor(iz)) + cz, int(np.floor(iy)) + cy, int(np.floor(ix)) + cx
+                    w = (1 - abs(iz - jz)) * (1 - abs(iy - jy)) * (1 - abs(ix - jx))
+                    jz, jy, jx = min(max(jz, 0), 3), min(max(jy, 0), 4), min(max(jx, 0), 5)
+                    ref = ref + w * vol[0, :, jz, jy, jx]
+        np.testing.assert_allclose(got[k].numpy(), ref.numpy(), atol=1e-12)
+
+
+def test_distance_grid_matches_brute_force(rng):
+    cfg = LvdConfig(grid=8)
+    pts = rng.uniform(-0.5, 0.5, (200, 3))
+    g = distance_grid(pts, cfg)
+    c = (np.arange(8) + 0.5) / 8 * 2 - 1
+    zz, yy, xx = np.meshgrid(c, c, c, indexing="ij")
+    d = cdist(np.stack([xx, yy, zz], -1).reshape(-1, 3), pts).min(1).reshape(8, 8, 8)
+    for k, b in enumerate(cfg.bands):
+        np.testing.assert_allclose(g[k], np.minimum(d, b) / b, atol=1e-6)
+
+
+def test_steps_on_a_tiny_set_lower_the_loss():
+    """Adam steps on one fixed tiny batch lower its L1 loss (the training objective)."""
+    from meshreg import body
+    from meshreg.methods.lvd.data import BodyPool, make_batch
+
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    cfg = LvdConfig(grid=16, channels=(8, 16), hidden=64, fourier=3)
+    batch = make_batch(BodyPool(2, rng, batch=2), cfg, rng, 2, 256)
+    m = LVD(body.rest_vertices(), cfg)
+    opt = torch.optim.Adam(m.parameters(), 3e-3)
+    losses = []
+    for _ in range(25):
+        grid, q, vid, target = batch
+        loss = (m.step(m.encoder(grid), q, vid) - target).abs().sum(-1).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.8 * losses[0], losses
+
+
+def test_train_checkpoint_resume_and_export(tmp_path):
+    from meshreg.methods.lvd.infer import load_model
+    from meshreg.methods.lvd.train import TrainConfig, export_weights, train
+
+    cfg = TrainConfig(out=str(tmp_path / "run"), steps=4, batch=1, n_query=64, pool=2, ckpt_every=2,
+                      model={"grid": 16, "channels": [4, 8], "hidden": 16, "fourier": 2})
+    meta = train(cfg, progress=False)
+    assert meta["step"] == 4 and (tmp_path / "run" / "loss.png").exists()
+    cfg.steps = 6
+    meta2 = train(cfg, resume=True, progress=False)
+    assert meta2["step"] == 6 and meta2["seconds"] >= meta["seconds"]
+    card = export_weights(tmp_path / "run" / "checkpoint.safetensors", tmp_path / "m.safetensors", {"name": "t"})
+    model = load_model(str(tmp_path / "m.safetensors"))
+    assert model.cfg.grid == 16 and card["steps"] == 6
+
+
+# ---------------------------------------------------------------- the shipped model
+
+def test_shipped_weights_verify_and_reproduce_the_recorded_prediction():
+    from meshreg.methods.lvd.infer import WEIGHTS, load_model, reference_prediction
+    from meshreg.weights import load_card
+
+    card = load_card(WEIGHTS)
+    model = load_model()
+    np.testing.assert_allclose(reference_prediction(model), np.array(card["check"]["values"]), atol=2e-5)
+
+
+def test_descent_converges_on_a_synthetic_scan():
+    """Rest-pose body, 3 mm noise, random facing: the steps shrink below the tolerance and LVD alone
+    lands within a few centimetres (measured: see the model card)."""
+    from meshreg import prepare
+    from meshreg.methods.lvd.infer import load_model, predict
+    from meshreg.synth import SynthOptions, body_case
+    from meshreg.template import load_template
+
+    case = body_case(4242, SynthOptions(kind="points", n_points=30_000, yaw_deg=None, noise_mm=3.0))
+    frame = prepare.make_frame(case.scan)
+    target = prepare.prepare_target(case.scan, frame)
+    model = load_model()
+    verts, conf, info = predict(model, target.points, load_template("anny"))
+    steps = info["mean_step"]
+    assert steps[info["iterations"] - 1] < model.cfg.tol * 1.5 and steps[info["iterations"] - 1] < 0.1 * steps[0]
+    err = np.linalg.norm(frame.to_scan(verts) - case.gt, axis=1).mean()
+    assert err < 0.08, err
+    assert conf.shape == (len(verts),) and 0 <= conf.min() and conf.max() <= 1
+
+
+def test_register_default_is_hybrid_end_to_end():
+    from meshreg import register
+    from meshreg.synth import SynthOptions, body_case
+
+    case = body_case(77, SynthOptions(kind="points", n_points=20_000))
+    reg = register(case.scan)
+    assert reg.method == "hybrid" and reg.vertices.shape == (13718, 3)
+    pa = reg.info["prealign"]
+    assert pa["hybrid_choice"] in pa["hybrid_scores"] and pa["hybrid_scores"][pa["hybrid_choice"]] == min(pa["hybrid_scores"].values())
+    assert np.linalg.norm(reg.vertices - case.gt, axis=1).mean() < 0.012
+    lvd = register(case.scan, method="lvd")
+    assert lvd.method == "lvd" and np.isfinite(lvd.vertices).all()
