@@ -162,3 +162,58 @@ def format_table(result: dict) -> str:
             f"{f(r, 'v2v_ratio_peer_over_ours', '%.1f'):>6s} {f(r, 'speedup_vs_peer', '%.1f'):>7s}"
         )
     return "\n".join(lines)
+
+
+def lvd_convergence(quick: bool = True, cases=None) -> dict:
+    """LVD's mean V2V (mm) after each descent iteration, overall and per body part, on the suite.
+
+    Returns {"iterations": [...], "overall": [...], "parts": {part: [...]}, "cases": n} (medians
+    over cases; cases that converge early keep their last value).
+    """
+    from meshreg import body, prepare
+    from meshreg.methods.lvd.infer import load_model, predict
+    from meshreg.template import load_template
+
+    tmpl, model, parts = load_template("anny"), load_model(), body.vertex_parts()
+    curves = []
+    for bc in suite(quick):
+        if cases and not any(bc.name.startswith(k) for k in cases):
+            continue
+        case = body_case(bc.seed, bc.options, bc.name)
+        frame = prepare.make_frame(case.scan)
+        target = prepare.prepare_target(case.scan, frame)
+        gt = frame.to_canonical(case.gt)
+        _, _, info = predict(model, target.points, tmpl, trajectory=True)
+        errs = np.array([np.linalg.norm(t - gt, axis=1) * 1000 for t in info["trajectory"]])  # (T, V) mm
+        curves.append(errs)
+    n = max(len(c) for c in curves)
+    pad = np.stack([np.vstack([c, np.repeat(c[-1:], n - len(c), axis=0)]) for c in curves])  # (cases, T, V)
+    out = {"iterations": list(range(1, n + 1)), "overall": np.median(pad.mean(2), axis=0).tolist(), "parts": {}, "cases": len(curves)}
+    for k, name in enumerate(body.PART_NAMES):
+        out["parts"][name] = np.median(pad[:, :, parts == k].mean(2), axis=0).tolist()
+    return out
+
+
+def plot_convergence(conv: dict, path) -> None:
+    """The seed's Fig. 1: error per descent iteration, overall and per body part."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from meshreg.io_utils import atomic_path
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(conv["iterations"], conv["overall"], "k-", lw=2.5, label="all vertices")
+    for name, vals in conv["parts"].items():
+        ax.plot(conv["iterations"], vals, lw=1.2, label=name)
+    ax.set_yscale("log")
+    ax.set_xlabel("LVD iteration")
+    ax.set_ylabel("V2V mean (mm), median over cases")
+    ax.set_title(f"LVD descent, {conv['cases']} bench cases")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)

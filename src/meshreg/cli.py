@@ -60,6 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--no-peer", action="store_true", help="skip trimesh's nricp_amberg")
     b.add_argument("--cases", nargs="*", help="only cases whose name starts with these")
     b.add_argument("--method", default="hybrid", choices=["nicp", "lvd", "hybrid"])
+    b.add_argument("--plot", help="only plot LVD's convergence (error per iteration, per body part) to this PNG")
 
     t = sub.add_parser("train", help="train a learned method on synthetic Anny data")
     t.add_argument("model", choices=["lvd"])
@@ -212,6 +213,15 @@ def cmd_bench(args) -> int:
     from meshreg.bench import format_table, run_bench
     from meshreg.io_utils import save_json
 
+    if args.plot:
+        from meshreg.bench import lvd_convergence, plot_convergence
+
+        conv = lvd_convergence(args.quick, args.cases)
+        plot_convergence(conv, args.plot)
+        if args.json:
+            save_json(args.json, conv)
+        print(f"LVD V2V by iteration (mm): " + " ".join(f"{v:.0f}" for v in conv["overall"]) + f"; wrote {args.plot}")
+        return 0
     result = run_bench(quick=args.quick, peer=not args.no_peer, cases=args.cases, method=args.method)
     print(format_table(result))
     print(json.dumps(result["summary"]))

@@ -29,10 +29,17 @@ def load_model(path: str | None = None) -> LVD:
     return model.eval()
 
 
-def predict(model: LVD, target_points: np.ndarray, template, working_vertices: int = 2500, full_iters: int = 3):
+DESCENT_ITERS = 9  # measured: the bench error is lowest after 8-9 iterations, then drifts up ~5 mm
+
+
+def predict(model: LVD, target_points: np.ndarray, template, working_vertices: int = 2500, full_iters: int = 3,
+            trajectory: bool = False, iters: int = DESCENT_ITERS):
     """LVD's fit of ``template`` (Anny, rest) to target points (N, 3) in canonical metres.
 
-    Returns vertices (V, 3) canonical metres, confidence (V,) in [0, 1], info dict.
+    ``iters`` coarse iterations (or fewer, once the mean step is below the tolerance), then
+    ``full_iters`` at full resolution. Returns vertices (V, 3) canonical metres, confidence (V,)
+    in [0, 1], info dict (with
+    ``trajectory``: the full-resolution vertices (V, 3) after every iteration, if asked).
     """
     cfg = model.cfg
     pn, centre = normalise(target_points, cfg)
@@ -41,16 +48,21 @@ def predict(model: LVD, target_points: np.ndarray, template, working_vertices: i
         vols = model.encoder(grid)
         coarse = template.coarse(working_vertices)
         rest_c = torch.as_tensor(coarse.vertices_for(template.vertices), dtype=torch.float32)
-        xc, _, hist = model.descend(vols, model.encode_rest(rest_c))
+        traj_c, traj_f = ([], []) if trajectory else (None, None)
+        xc, _, hist = model.descend(vols, model.encode_rest(rest_c), iters=iters, trajectory=traj_c)
         x0 = torch.as_tensor(coarse.upsample(xc.numpy()), dtype=torch.float32)
-        x, last, hist_f = model.descend(vols, model.rest_enc, x0=x0, iters=full_iters, tol=0.0)
+        x, last, hist_f = model.descend(vols, model.rest_enc, x0=x0, iters=full_iters, tol=0.0, trajectory=traj_f)
     verts = x.numpy().astype(np.float64) * cfg.extent + centre
+    info = {"iterations": len(hist), "mean_step": hist + hist_f, "full_iterations": len(hist_f)}
+    if trajectory:
+        info["trajectory"] = [coarse.upsample(t.numpy()) * cfg.extent + centre for t in traj_c] + \
+                             [t.numpy() * cfg.extent + centre for t in traj_f]
     from scipy.spatial import cKDTree
 
     d, _ = cKDTree(target_points).query(verts, workers=-1)
     step_m = last.numpy() * cfg.extent
     conf = np.exp(-((d / 0.03) ** 2)) * np.exp(-((step_m / 0.01) ** 2))
-    return verts, conf, {"iterations": len(hist), "mean_step": hist + hist_f, "full_iterations": len(hist_f)}
+    return verts, conf, info
 
 
 def reference_prediction(model: LVD, count: int = 16) -> np.ndarray:

@@ -134,11 +134,13 @@ class LVD(nn.Module):
         return self.head(sample_features(vols, q), q, self.rest_enc[vid])
 
     @torch.no_grad()
-    def descend(self, vols, enc: torch.Tensor, x0: torch.Tensor | None = None, iters: int | None = None, tol: float | None = None):
+    def descend(self, vols, enc: torch.Tensor, x0: torch.Tensor | None = None, iters: int | None = None, tol: float | None = None,
+                trajectory: list | None = None):
         """Iterate x <- x + step(x) for P template points with encodings enc (P, E).
 
         vols: the encoder's output for one scan; x0: (P, 3) start (default: the grid centre).
-        Returns positions (P, 3) normalised, the last step norms (P,), the mean step per iteration.
+        Returns positions (P, 3) normalised, the last step norms (P,), the mean step per iteration;
+        ``trajectory``, if a list, receives the positions after every iteration.
         """
         iters = self.cfg.iters if iters is None else iters
         tol = self.cfg.tol if tol is None else tol
@@ -149,6 +151,8 @@ class LVD(nn.Module):
             s = self.head(sample_features(vols, x), x, e)
             x = x + s
             history.append(float(s.norm(dim=-1).mean()))
+            if trajectory is not None:
+                trajectory.append(x[0].clone())
             if history[-1] < tol:
                 break
         return x[0], s[0].norm(dim=-1), history
