@@ -86,12 +86,14 @@ def register(
     from meshreg.methods.lvd.infer import load_model, predict
 
     t = time.perf_counter()
-    lvd_verts, lvd_conf, lvd_info = predict(load_model(), target.points, tmpl)
+    model = load_model()
+    lvd_verts, lvd_conf, lvd_info = predict(model, target.points, tmpl)
     timings["lvd"] = time.perf_counter() - t
     deadline.check("LVD")
     if method == "lvd":
         return _finish(scan, frame, tmpl, target, lvd_verts, lvd_conf, None, method,
-                       [{"lvd_mean_step": m} for m in lvd_info["mean_step"]], timings, lvd_info, {"lvd": lvd_info}, t0, lm)
+                       [{"lvd_mean_step": m} for m in lvd_info["mean_step"]], timings, {"lvd": model.cfg.as_dict()},
+                       {"lvd": lvd_info}, t0, lm)
     # hybrid: NICP steered by LVD's confident vertices (and the user's landmarks), and NICP alone
     # (with the user's landmarks); the fit that explains the scan better (fit_score) wins
     lm_lvd = _merge_landmarks(lm, *_lvd_landmarks(lvd_verts, lvd_conf))
@@ -102,7 +104,7 @@ def register(
     fit = fits[best]
     align_info = {**fit["align"], "lvd": lvd_info, "hybrid_scores": scores, "hybrid_choice": best}
     return _finish(scan, frame, fit["template"], target, *fit["result"], method, fit["history"], timings,
-                   opts.as_dict(), align_info, t0, fits[best]["landmarks"])
+                   {**opts.as_dict(), "lvd": model.cfg.as_dict()}, align_info, t0, fit["landmarks"])
 
 
 def _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings, prefix=""):

@@ -196,24 +196,9 @@ def lvd_convergence(quick: bool = True, cases=None) -> dict:
 
 def plot_convergence(conv: dict, path) -> None:
     """The seed's Fig. 1: error per descent iteration, overall and per body part."""
-    import matplotlib
+    from meshreg.render import line_plot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from meshreg.io_utils import atomic_path
-
-    fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(conv["iterations"], conv["overall"], "k-", lw=2.5, label="all vertices")
-    for name, vals in conv["parts"].items():
-        ax.plot(conv["iterations"], vals, lw=1.2, label=name)
-    ax.set_yscale("log")
-    ax.set_xlabel("LVD iteration")
-    ax.set_ylabel("V2V mean (mm), median over cases")
-    ax.set_title(f"LVD descent, {conv['cases']} bench cases")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=100)
-    plt.close(fig)
+    it = conv["iterations"]
+    series = {"all vertices": (it, conv["overall"]), **{name: (it, v) for name, v in conv["parts"].items()}}
+    line_plot(path, series, "LVD iteration", "V2V mean (mm), median over cases",
+              f"LVD descent, {conv['cases']} bench cases", bold="all vertices")

@@ -16,7 +16,6 @@ def render_views(path, vertices, faces, values=None, label="error (mm)", vmax=No
     from matplotlib.collections import PolyCollection
 
     from meshreg.geometry import face_normals
-    from meshreg.io_utils import atomic_path
 
     v = np.asarray(vertices, float)
     fn = face_normals(v, faces)
@@ -49,6 +48,40 @@ def render_views(path, vertices, faces, values=None, label="error (mm)", vmax=No
         fig.colorbar(sm, ax=axes, shrink=0.7, label=label)
     if title:
         fig.suptitle(title, fontsize=10)
+    save_figure(fig, path, forbid)
+
+
+def save_figure(fig, path, forbid=(), dpi=None) -> None:
+    """Write a matplotlib figure as PNG through an atomic rename, then close it."""
+    import matplotlib.pyplot as plt
+
+    from meshreg.io_utils import atomic_path
+
     with atomic_path(path, forbid) as tmp:
-        fig.savefig(tmp, format="png")
+        fig.savefig(tmp, format="png", dpi=dpi)
     plt.close(fig)
+
+
+def line_plot(path, series: dict, xlabel: str, ylabel: str, title: str | None = None, log_y: bool = True,
+              bold: str | None = None) -> None:
+    """A PNG of curves {label: (x (T,), y (T,))}; ``bold`` names the one drawn thick and black."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for label, (x, y) in series.items():
+        style = {"color": "k", "lw": 2.5} if label == bold else {"lw": 1.2}
+        ax.plot(x, y, label=label, **style)
+    if log_y:
+        ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title)
+    ax.grid(alpha=0.3)
+    if len(series) > 1:
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=100)

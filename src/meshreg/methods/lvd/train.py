@@ -158,26 +158,13 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
 
 
 def plot_losses(losses, path):
+    """Training curve [[step, L1], ...] as a PNG."""
     if not losses:
         return
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from meshreg.io_utils import atomic_path
+    from meshreg.render import line_plot
 
     a = np.asarray(losses)
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    ax.plot(a[:, 0], a[:, 1])
-    ax.set_xlabel("step")
-    ax.set_ylabel("L1 of clipped steps (normalised)")
-    ax.set_yscale("log")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=100)
-    plt.close(fig)
+    line_plot(path, {"L1": (a[:, 0], a[:, 1])}, "step", "L1 of clipped steps (normalised)")
 
 
 def export_weights(checkpoint: str | Path, out: str | Path, card: dict) -> dict:
