@@ -37,10 +37,14 @@ def register(
     options: method options (:class:`~meshreg.methods.nicp.NicpOptions` for ``nicp``).
     max_seconds: stop with a :class:`MeshregError` once this wall time is spent.
     """
+    return _register(scan, template, method, landmarks, units, up, options, progress, seed, Deadline(max_seconds))[0]
+
+
+def _register(scan, template, method, landmarks, units, up, options, progress, seed, deadline):
+    """register(), also returning the prepared target and the frame: (Registration, Target, Frame)."""
     if method is not None and method not in METHODS:
         raise MeshregError(f"unknown method '{method}'; choose one of {', '.join(METHODS)}")
     timings = {}
-    deadline = Deadline(max_seconds)
     t0 = time.perf_counter()
     if not isinstance(scan, Scan):
         scan = load_scan(scan)
@@ -79,7 +83,7 @@ def register(
     if method == "nicp":
         fit = _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings)
         return _finish(scan, frame, fit["template"], target, *fit["result"], method, fit["history"], timings,
-                       opts.as_dict(), fit["align"], t0, lm)
+                       opts.as_dict(), fit["align"], t0, lm), target, frame
 
     if tmpl.name != "anny":
         raise MeshregError(f"--method {method} is trained for the anny template; use --method nicp with other templates")
@@ -93,7 +97,7 @@ def register(
     if method == "lvd":
         return _finish(scan, frame, tmpl, target, lvd_verts, lvd_conf, None, method,
                        [{"lvd_mean_step": m} for m in lvd_info["mean_step"]], timings, {"lvd": model.cfg.as_dict()},
-                       {"lvd": lvd_info}, t0, lm)
+                       {"lvd": lvd_info}, t0, lm), target, frame
     # hybrid: NICP steered by LVD's confident vertices (and the user's landmarks), and NICP alone
     # (with the user's landmarks); the fit that explains the scan better (fit_score) wins
     lm_lvd = _merge_landmarks(lm, *_lvd_landmarks(lvd_verts, lvd_conf))
@@ -104,7 +108,7 @@ def register(
     fit = fits[best]
     align_info = {**fit["align"], "lvd": lvd_info, "hybrid_scores": scores, "hybrid_choice": best}
     return _finish(scan, frame, fit["template"], target, *fit["result"], method, fit["history"], timings,
-                   {**opts.as_dict(), "lvd": model.cfg.as_dict()}, align_info, t0, fit["landmarks"])
+                   {**opts.as_dict(), "lvd": model.cfg.as_dict()}, align_info, t0, fit["landmarks"]), target, frame
 
 
 def _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings, prefix=""):

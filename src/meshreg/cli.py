@@ -37,6 +37,25 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--max-seconds", type=float, default=None, help="stop cleanly (exit 2, nothing written) after this wall time")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
+    f = sub.add_parser("fit", help="fit Anny's pose and phenotype to a registration or a scan")
+    f.add_argument("source", help="a registration (a mesh in Anny's topology) or a raw scan (registered first)")
+    f.add_argument("-o", "--out", required=True, help="parameters as JSON (re-loadable by 'meshreg repose')")
+    f.add_argument("--mesh", help="the fitted body as a mesh, in the input's units and frame")
+    f.add_argument("--offsets", action="store_true", help="Anny+D: add smooth per-vertex offsets (clothing, hair)")
+    f.add_argument("--method", default=None, choices=["nicp", "lvd", "hybrid"], help="registration method for a raw scan")
+    f.add_argument("--png", help="picture of the fitted body coloured by its distance to the input")
+    f.add_argument("--units", default="auto", choices=["auto", "m", "cm", "mm"])
+    f.add_argument("--up", default="z", choices=["z", "y", "x", "-z", "-y", "-x"])
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--max-seconds", type=float, default=None, help="stop cleanly (exit 2, nothing written) after this wall time")
+    f.add_argument("-q", "--quiet", action="store_true")
+
+    rp = sub.add_parser("repose", help="re-pose a fitted body (meshreg fit's JSON)")
+    rp.add_argument("params", help="parameters JSON written by 'meshreg fit'")
+    rp.add_argument("--pose", required=True, help="rest, apose (Anny's rest), tpose, or another parameters JSON")
+    rp.add_argument("-o", "--out", required=True, help="output mesh (.ply, .obj, .off, .stl, .glb, .npy)")
+    rp.add_argument("--no-offsets", action="store_true", help="leave out the Anny+D offsets")
+
     s = sub.add_parser("synth", help="make a synthetic scan with ground truth")
     s.add_argument("out_dir")
     s.add_argument("--family", default="body", choices=["body", "ellipsoid", "metaballs"])
@@ -80,7 +99,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return {"register": cmd_register, "synth": cmd_synth, "bench": cmd_bench, "demo": cmd_demo,
-                "train": cmd_train}[args.command](args)
+                "train": cmd_train, "fit": cmd_fit, "repose": cmd_repose}[args.command](args)
     except MeshregError as exc:
         sys.stderr.write(f"meshreg: error: {exc}\n")
         return 2
@@ -133,6 +152,72 @@ def cmd_register(args) -> int:
     if not args.quiet:
         print(f"registered {Path(args.scan).name} -> {args.out}: {len(reg.vertices)} vertices, "
               f"mean confidence {reg.confidence.mean():.2f}, {wall:.1f} s")
+    return 0
+
+
+def _mesh_out(path):
+    from meshreg.errors import MeshregError
+    from meshreg.scan import MESH_FORMATS
+
+    if path is not None and Path(path).suffix.lower() not in MESH_FORMATS + (".npy",):
+        raise MeshregError(f"mesh output must end in one of {', '.join(MESH_FORMATS + ('.npy',))}; got '{Path(path).suffix or '(none)'}'")
+
+
+def _write_mesh(path, vertices, faces, forbid):
+    from meshreg.io_utils import save_npy
+    from meshreg.scan import save_scan
+
+    if Path(path).suffix.lower() == ".npy":
+        save_npy(path, vertices, forbid)
+    else:
+        save_scan(path, vertices, faces=faces, forbid=forbid)
+
+
+def cmd_fit(args) -> int:
+    from meshreg import body
+    from meshreg.anny_params import save_params
+    from meshreg.errors import Deadline, MeshregError
+    from meshreg.fitting import fit
+
+    _check_outputs([args.source], [args.out, args.mesh, args.png])
+    if Path(args.out).suffix.lower() != ".json":
+        raise MeshregError(f"-o must be a .json file; got '{args.out}'")
+    _mesh_out(args.mesh)
+    Deadline(args.max_seconds)
+    t0 = time.perf_counter()
+    params = fit(args.source, offsets=args.offsets, units=args.units, up=args.up, method=args.method, seed=args.seed,
+                 max_seconds=args.max_seconds, progress=not args.quiet)
+    verts = params.vertices()
+    if args.mesh:
+        _write_mesh(args.mesh, verts, body.faces(), (args.source,))
+    if args.png:
+        from meshreg.prepare import up_rotation
+        from meshreg.render import render_views
+
+        d = params.info["distance_to_input_mm"]
+        render_views(args.png, verts @ up_rotation(args.up).T, body.faces(), params.residual_mm, vmax=30.0,
+                     label="distance to input (mm)", title=f"meshreg fit: mean {d['mean']:.1f} mm", forbid=(args.source,))
+    save_params(params, args.out)
+    if not args.quiet:
+        m = params.info["measurements"]
+        print(f"fitted {Path(args.source).name} -> {args.out}: mean distance {params.info['distance_to_input_mm']['mean']:.1f} mm, "
+              f"height {m['height_m']:.3f} m, {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def cmd_repose(args) -> int:
+    from meshreg import body
+    from meshreg.anny_params import NAMED_POSES, load_params
+    from meshreg.fitting import repose
+
+    pose_file = None if args.pose in NAMED_POSES else args.pose
+    _check_outputs([args.params, pose_file], [args.out])
+    _mesh_out(args.out)
+    params = load_params(args.params)
+    pose = args.pose if pose_file is None else load_params(pose_file)
+    verts = repose(params, pose, with_offsets=not args.no_offsets)
+    _write_mesh(args.out, verts, body.faces(), (args.params,))
+    print(f"re-posed {Path(args.params).name} to {args.pose} -> {args.out}")
     return 0
 
 

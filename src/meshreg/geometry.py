@@ -119,3 +119,15 @@ def border_points(points: np.ndarray, normals: np.ndarray, k: int = 30, threshol
     off -= np.einsum("nd,nd->n", off, normals)[:, None] * normals
     scale = dist[:, 1:].mean(axis=1) + 1e-12
     return np.linalg.norm(off, axis=1) / scale > threshold
+
+
+def uniform_laplacian(n_vertices: int, faces: np.ndarray):
+    """(V, V) sparse graph Laplacian I - D^-1 A over the mesh edges (isolated vertices: zero rows)."""
+    import scipy.sparse as sp
+
+    e = unique_edges(faces)
+    a = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
+                      shape=(n_vertices, n_vertices)).tocsr()
+    deg = np.asarray(a.sum(axis=1)).ravel()
+    inv = np.where(deg > 0, 1.0 / np.maximum(deg, 1), 0.0)
+    return (sp.diags((deg > 0).astype(np.float64)) - sp.diags(inv) @ a).tocsr()

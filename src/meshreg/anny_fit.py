@@ -1,0 +1,425 @@
+"""Fit Anny's pose and phenotype (and optional per-vertex offsets) to a registration or a scan.
+
+A registration gives dense correspondences: vertex i of the target is Anny's vertex i. The fit
+minimises a robust (Cauchy) distance between Anny's posed vertices and the target's, weighted
+by the registration's confidence, in three stages, each by L-BFGS through Anny's
+differentiable skinning (~13 ms per evaluation on this CPU):
+
+1. global: placement and phenotype, on the torso and head only (limbs still at rest);
+2. limbs: + the spine, neck, head, arms and legs (the bones with joint limits);
+3. everything: + hands, feet, toes and the rest, with a weak pull toward rest.
+
+The pose prior is a squared hinge outside the joint limits of :mod:`meshreg.poses`; the
+phenotype is bounded by construction (``0.5 + 0.5 sin u``) with a weak pull toward the mean.
+A raw scan is registered first; the fit is then refined on the scan's surface (ICP rounds on
+the parametric body). "Anny+D" offsets are solved last, in closed form (a sparse Laplacian-
+smoothed least squares), in the rest space so they re-pose with the body.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from meshreg.anny_params import AnnyParams, forward
+from meshreg.errors import Deadline
+
+
+@dataclasses.dataclass
+class FitOptions:
+    """iters: L-BFGS iterations per stage; sigma: robust scale (m); limit_weight: squared-hinge
+    weight outside the joint limits (per rad^2); rest_weight: pull toward rest of the bones without
+    limits; phenotype_prior: pull toward the mean phenotype; scan_rounds: ICP rounds on a scan;
+    offset_smooth: Laplacian weight of the Anny+D offsets."""
+
+    iters: tuple = (15, 30, 80)
+    alternations: int = 2
+    sigma: float = 0.03
+    limit_weight: float = 0.05
+    rest_weight: float = 2e-4
+    phenotype_prior: float = 2e-5
+    scan_rounds: int = 4
+    scan_iters: int = 15
+    offset_smooth: float = 4.0
+
+    def as_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+
+def bone_groups() -> dict:
+    """Bone indices: 'limbs' (with joint limits) and 'rest' (the others, root excluded)."""
+    from meshreg import body
+    from meshreg.poses import mirrored_limits
+
+    labels = body.bone_labels()
+    limited = [labels.index(b) for b in mirrored_limits() if b in labels]
+    others = [i for i in range(1, len(labels)) if i not in limited]
+    return {"limbs": np.array(sorted(limited)), "rest": np.array(others)}
+
+
+def limit_arrays():
+    """(J, 3) lower and upper limits in radians (+-inf where a bone has none)."""
+    from meshreg import body
+    from meshreg.poses import mirrored_limits
+
+    labels = body.bone_labels()
+    lo = np.full((len(labels), 3), -np.inf)
+    hi = np.full((len(labels), 3), np.inf)
+    for b, lims in mirrored_limits().items():
+        if b in labels:
+            i = labels.index(b)
+            lo[i], hi[i] = np.deg2rad([l[0] for l in lims]), np.deg2rad([l[1] for l in lims])
+    return lo, hi
+
+
+class _Problem:
+    """The parameters being optimised and the prior terms; ``body()`` gives (V, 3) vertices."""
+
+    def __init__(self, params: AnnyParams, opts: FitOptions):
+        self.opts = opts
+        t = lambda a: torch.as_tensor(np.asarray(a, np.float64))
+        self.u = t(np.arcsin(np.clip(2 * params.phenotype - 1, -1, 1))).requires_grad_()
+        self.pose = t(params.pose).clone().requires_grad_()
+        self.rot = t(params.rotation).clone().requires_grad_()
+        self.trans = t(params.translation).clone().requires_grad_()
+        self.offsets = None if params.offsets is None else t(params.offsets)
+        lo, hi = limit_arrays()
+        self.lo, self.hi = t(np.where(np.isfinite(lo), lo, -1e9)), t(np.where(np.isfinite(hi), hi, 1e9))
+        groups = bone_groups()
+        self.rest_mask = torch.zeros(len(lo), 1, dtype=torch.float64)
+        self.rest_mask[groups["rest"]] = 1.0
+        self.groups = groups
+        self.frame, self.info = params.frame, dict(params.info)
+
+    def phenotype(self):
+        return 0.5 + 0.5 * torch.sin(self.u)
+
+    def body(self):
+        off = None if self.offsets is None else self.offsets[None]
+        return forward(self.phenotype()[None], self.pose[None], self.rot[None], self.trans[None], off)[0]
+
+    def prior(self):
+        o = self.opts
+        excess = torch.relu(self.lo - self.pose) + torch.relu(self.pose - self.hi)
+        limits = o.limit_weight * excess[1:].square().sum()
+        rest = o.rest_weight * (self.rest_mask * self.pose.square()).sum()
+        pheno = o.phenotype_prior * (self.phenotype() - 0.5).square().sum()
+        return limits + rest + pheno
+
+    def params(self, info=None) -> AnnyParams:
+        pose = self.pose.detach().numpy().copy()
+        pose[0] = 0.0
+        return AnnyParams(self.phenotype().detach().numpy().copy(), pose, self.rot.detach().numpy().copy(),
+                          self.trans.detach().numpy().copy(), None if self.offsets is None else self.offsets.numpy().copy(),
+                          self.frame, {**self.info, **(info or {})})
+
+    def run(self, loss_fn, variables, bones, iters):
+        """L-BFGS on ``variables`` (names), the pose restricted to ``bones`` (indices); returns the last loss."""
+        mask = torch.zeros(self.pose.shape[0], 1, dtype=torch.float64)
+        if bones is not None and len(bones):
+            mask[bones] = 1.0
+        tensors = [getattr(self, v) for v in variables]
+        opt = torch.optim.LBFGS(tensors, lr=1.0, max_iter=iters, history_size=20, line_search_fn="strong_wolfe",
+                                tolerance_grad=1e-10, tolerance_change=1e-13)
+        last = [np.inf]
+
+        def closure():
+            opt.zero_grad()
+            loss = loss_fn(self.body()) + self.prior()
+            loss.backward()
+            if self.pose.grad is not None:
+                self.pose.grad.mul_(mask)
+            last[0] = float(loss.detach())
+            return loss
+
+        opt.step(closure)
+        return last[0]
+
+
+def _robust(r2, sigma):
+    """Cauchy: sigma^2 log(1 + r^2 / sigma^2), ~r^2 for small residuals."""
+    return sigma**2 * torch.log1p(r2 / sigma**2)
+
+
+AGES, HEIGHTS = (0.1, 0.3, 0.5, 0.75, 1.0), (0.0, 0.33, 0.67, 1.0)
+
+
+def initial_params(target: np.ndarray, weights: np.ndarray, frame: dict | None = None) -> AnnyParams:
+    """The best start over an (age, height) grid: each candidate placed by a rigid Procrustes of
+    its hips and posed by :func:`procrustes_pose`, scored by the robust mean distance."""
+    from meshreg import body
+
+    grid = np.array([[0.5, a, 0.5, 0.5, h, 0.5] for a in AGES for h in HEIGHTS])
+    rest_all = body.pose_bodies(grid)
+    best = None
+    for ph, rest in zip(grid, rest_all):
+        params = _place(AnnyParams.neutral(), rest, target, weights)
+        params.phenotype = ph
+        params.pose = procrustes_pose(params, target, weights)
+        d2 = np.square(params.vertices(canonical=True) - target).sum(1)
+        score = float((weights * np.log1p(d2 / 0.03**2)).sum())
+        if best is None or score < best[0]:
+            best = (score, params)
+    params = best[1]
+    if frame is not None:
+        params.frame = frame
+    return params
+
+
+def _place(params: AnnyParams, rest: np.ndarray, target: np.ndarray, weights: np.ndarray) -> AnnyParams:
+    """Placement from a rigid Procrustes of the rest body's (V, 3) hips (the bones no pose moves
+    relative to the root) onto the target's."""
+    import roma
+
+    from meshreg import body
+    from meshreg.align import umeyama
+
+    labels = body.bone_labels()
+    hips = [labels.index(b) for b in ("root", "pelvis.L", "pelvis.R", "spine05") if b in labels]
+    core = (_bone_weights()[:, hips].sum(1) > 0.5) & (weights > 0.05)
+    if core.sum() < 20:
+        core = weights > 0.05
+    sim = umeyama(rest[core], target[core], weights[core], with_scale=False)
+    params.rotation = roma.rotmat_to_rotvec(torch.as_tensor(sim.rotation)).numpy()
+    params.translation = np.asarray(sim.translation, np.float64)
+    params.pose = np.zeros_like(params.pose)
+    return params
+
+
+def procrustes_pose(params: AnnyParams, target: np.ndarray, weights: np.ndarray, min_weight: float = 15.0) -> np.ndarray:
+    """(J, 3) local-ref pose from per-bone rigid Procrustes down the kinematic tree (~40 ms).
+
+    Each bone's rotation about its posed head (placed by its parent) is the weighted Kabsch
+    fit of its skinned vertices' rest positions to the target's; bones with under 3 vertices'
+    worth of weight keep their parent's rotation. The placement and phenotype are kept.
+    """
+    import roma
+
+    from meshreg import body
+
+    m = body.anny_model()
+    with torch.no_grad():
+        out = m(pose_parameters=body.identity_pose(1), phenotype_kwargs=torch.as_tensor(params.phenotype)[None])
+    rest_poses = out["rest_bone_poses"][0].numpy()
+    rest_v = out["rest_vertices"][0].numpy()
+    heads = rest_poses[:, :3, 3]
+    wb = _bone_weights() * np.asarray(weights, np.float64)[:, None]  # (V, J)
+    lo, hi = limit_arrays()
+    max_angle = np.where(np.isfinite(lo).all(1), np.maximum(np.abs(lo), np.abs(hi)).max(1, initial=0) + np.deg2rad(25),
+                         np.deg2rad(60))
+    place = np.eye(4)
+    place[:3, :3] = roma.rotvec_to_rotmat(torch.as_tensor(params.rotation)).numpy()
+    place[:3, 3] = params.translation
+    delta = np.zeros((len(heads), 4, 4))
+    delta[0] = place @ np.linalg.inv(rest_poses[0])  # the root's skinning transform
+    for j in range(1, len(heads)):
+        p = m.bone_parents[j]
+        head = delta[p, :3, :3] @ heads[j] + delta[p, :3, 3]
+        w = wb[:, j]
+        rot = delta[p, :3, :3]
+        if w.sum() > min_weight:
+            sel = w > 1e-4
+            h = ((rest_v[sel] - heads[j]) * w[sel, None]).T @ (target[sel] - head)
+            u, _, vt = np.linalg.svd(h)
+            cand = vt.T @ np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))]) @ u.T
+            local = np.arccos(np.clip((np.trace(delta[p, :3, :3].T @ cand) - 1) / 2, -1, 1))
+            if local < max_angle[j]:  # a flipped Kabsch solution (few or flat vertices) is refused
+                rot = cand
+        delta[j, :3, :3], delta[j, :3, 3], delta[j, 3, 3] = rot, head - rot @ heads[j], 1.0
+    bone_poses = delta @ rest_poses
+    local = m.get_pose_parameterization({"rest_bone_poses": out["rest_bone_poses"],
+                                         "bone_poses": torch.as_tensor(bone_poses)[None]}, "local-ref")[0]
+    pose = roma.rotmat_to_rotvec(local[:, :3, :3]).numpy()
+    pose[0] = 0.0
+    return pose
+
+
+@functools.lru_cache(maxsize=1)
+def _bone_weights() -> np.ndarray:
+    """(V, J) dense skinning weights."""
+    from meshreg import body
+
+    m = body.anny_model()
+    idx, w = m.vertex_bone_indices.numpy(), m.vertex_bone_weights.numpy()
+    out = np.zeros((len(idx), m.bone_count))
+    np.add.at(out, (np.repeat(np.arange(len(idx)), idx.shape[1]), idx.ravel()), w.ravel())
+    return out
+
+
+def phenotype_gauss_newton(params: AnnyParams, target: np.ndarray, weights: np.ndarray, opts: FitOptions,
+                           iters: int = 6, h: float = 0.02, max_step: float = 0.2) -> np.ndarray:
+    """(6,) phenotype by damped Gauss-Newton with a finite-difference Jacobian (one batched Anny
+    call per iteration), pose and placement fixed, Cauchy (IRLS) weights; the best iterate is
+    kept. Anny blends phenotypes piecewise linearly, which a smooth quasi-Newton handles badly."""
+    from meshreg.anny_params import forward
+
+    ph = params.phenotype.copy()
+    _, pose, rot, tr, _ = params.tensors(with_offsets=False)
+    best = None
+    for _ in range(iters):
+        step = np.where(ph + h <= 1.0, h, -h)
+        batch = np.vstack([ph, ph + np.diag(step)])
+        with torch.no_grad():
+            v = forward(torch.as_tensor(batch), pose.expand(7, -1, -1), rot.expand(7, -1), tr.expand(7, -1)).numpy()
+        r = target - v[0]  # (V, 3)
+        d2 = np.square(r).sum(1)
+        score = float((weights * np.log1p(d2 / opts.sigma**2)).sum())
+        if best is None or score < best[0]:
+            best = (score, ph.copy())
+        irls = weights / (1.0 + d2 / opts.sigma**2)
+        jac = (v[1:] - v[0][None]) / step[:, None, None]  # (6, V, 3)
+        a = jac.reshape(6, -1).T * np.repeat(np.sqrt(irls), 3)[:, None]
+        b = r.ravel() * np.repeat(np.sqrt(irls), 3)
+        lam = 1e-3 * np.trace(a.T @ a) / 6 + opts.phenotype_prior * irls.sum()
+        delta = np.linalg.solve(a.T @ a + lam * np.eye(6), a.T @ b - opts.phenotype_prior * irls.sum() * (ph - 0.5))
+        ph = np.clip(ph + np.clip(delta, -max_step, max_step), 0.0, 1.0)
+    return best[1]
+
+
+def fit_correspondences(target: np.ndarray, weights: np.ndarray | None = None, opts: FitOptions | None = None,
+                        init: AnnyParams | None = None, frame: dict | None = None, deadline: Deadline | None = None,
+                        progress: bool = False) -> AnnyParams:
+    """Fit Anny to target vertices (V, 3), canonical metres, in Anny's vertex order.
+
+    weights: (V,) per-vertex trust in [0, 1] (a registration's confidence), default all 1.
+    Returns the fitted :class:`AnnyParams`; ``info`` holds per-stage losses and the RMS distance.
+    """
+    from meshreg import body
+
+    opts = opts or FitOptions()
+    deadline = deadline or Deadline()
+    target = np.asarray(target, np.float64)
+    w = np.ones(len(target)) if weights is None else np.clip(np.asarray(weights, np.float64), 0, 1)
+    w = np.where(np.isfinite(target).all(1), w, 0.0)
+    target = np.where(np.isfinite(target), target, 0.0)
+    params = init or initial_params(target, w, frame)
+    prob = _Problem(params, opts)
+    tgt, wt = torch.as_tensor(target), torch.as_tensor(w)
+    core = torch.as_tensor(np.isin(body.vertex_parts(), (0, 1)).astype(np.float64)) * wt
+
+    def loss_on(weight):
+        total = weight.sum().clamp_min(1e-9)
+        return lambda v: (weight * _robust((v - tgt).square().sum(-1), opts.sigma)).sum() / total
+
+    everything = np.arange(1, prob.pose.shape[0])
+    history = []
+    t0 = time.perf_counter()
+
+    def log(name, loss):
+        history.append({"stage": name, "loss": loss, "seconds": round(time.perf_counter() - t0, 3)})
+        if progress:
+            print(f"fit {name}: loss {loss:.3e}", flush=True)
+
+    if init is None:  # global: shape and placement, alternating with a closed-form pose
+        for k in range(opts.alternations):
+            deadline.check("the Anny fit (global)")
+            log(f"global {k}", prob.run(loss_on(wt), ["rot", "trans"], None, opts.iters[0]))
+            with torch.no_grad():
+                prob.u.copy_(torch.as_tensor(np.arcsin(2 * phenotype_gauss_newton(prob.params(), target, w, opts) - 1)))
+            with torch.no_grad():
+                prob.pose.copy_(torch.as_tensor(procrustes_pose(prob.params(), target, w)))
+    deadline.check("the Anny fit (limbs)")
+    log("limbs", prob.run(loss_on(wt), ["u", "rot", "trans", "pose"], bone_groups()["limbs"], opts.iters[1]))
+    deadline.check("the Anny fit (everything)")
+    log("everything", prob.run(loss_on(wt), ["u", "rot", "trans", "pose"], everything, opts.iters[2]))
+    with torch.no_grad():
+        d = (prob.body() - tgt).norm(dim=-1).numpy()
+    info = {"stages": history, "mean_distance_m": float((d * w).sum() / max(w.sum(), 1e-9)),
+            "median_distance_m": float(np.median(d[w > 0.05])) if (w > 0.05).any() else float("nan")}
+    return prob.params({"fit": info})
+
+
+def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.ndarray | None = None,
+                   weights: np.ndarray | None = None, opts: FitOptions | None = None,
+                   deadline: Deadline | None = None) -> AnnyParams:
+    """ICP rounds of the parametric body on scan points (N, 3), canonical metres.
+
+    Each round matches scan points to their nearest body vertices and body vertices to their
+    nearest scan points (within 5 cm; unseen parts of a partial scan stay unmatched), then runs
+    L-BFGS on pose, phenotype and placement. ``correspondences`` (V, 3) with ``weights`` (V,), a
+    registration's, keep a weak pull that stops the body from sliding along limbs.
+    """
+    opts = opts or FitOptions()
+    deadline = deadline or Deadline()
+    prob = _Problem(params, opts)
+    rng = np.random.default_rng(0)
+    pts = points[rng.choice(len(points), min(len(points), 8000), replace=False)]
+    p_t = torch.as_tensor(pts)
+    tree = cKDTree(pts)
+    everything = np.arange(1, prob.pose.shape[0])
+    corr = None if correspondences is None else (torch.as_tensor(correspondences), torch.as_tensor(
+        np.ones(len(correspondences)) if weights is None else weights))
+    history = []
+    for r in range(opts.scan_rounds):
+        deadline.check("the Anny fit (scan refinement)")
+        with torch.no_grad():
+            v = prob.body().numpy()
+        _, near_v = cKDTree(v).query(pts, workers=2)  # scan -> body
+        d_b, near_p = tree.query(v, workers=2)  # body -> scan
+        ok = d_b < 0.05
+        nv, npt = torch.as_tensor(near_v), torch.as_tensor(near_p[ok])
+        ok_t = torch.as_tensor(np.flatnonzero(ok))
+        sig = opts.sigma
+
+        def loss(body):
+            e = _robust((body[nv] - p_t).square().sum(-1), sig).mean()
+            e = e + _robust((body[ok_t] - p_t[npt]).square().sum(-1), sig).mean() if len(ok_t) else e
+            if corr is not None:
+                e = e + 0.1 * (corr[1] * _robust((body - corr[0]).square().sum(-1), sig)).sum() / corr[1].sum().clamp_min(1e-9)
+            return e
+
+        val = prob.run(loss, ["u", "rot", "trans", "pose"], everything, opts.scan_iters)
+        history.append({"round": r, "loss": val, "matched_vertices": int(ok.sum())})
+    out = prob.params()
+    out.info["scan_refinement"] = history
+    return out
+
+
+def fit_offsets(params: AnnyParams, target: np.ndarray, weights: np.ndarray | None = None, smooth: float = 4.0,
+                max_offset: float = 0.1) -> AnnyParams:
+    """Anny+D: per-vertex offsets (V, 3) that carry the fitted body onto target (V, 3), canonical metres.
+
+    Solved in the posed frame as min sum_i w_i |d_i - r_i|^2 + smooth |L d|^2 (L the graph
+    Laplacian, r_i the residual capped at ``max_offset``), then mapped to the rest space through
+    each vertex's blended skinning rotation, so the offsets re-pose with the body.
+    """
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import splu
+
+    from meshreg import body, geometry
+
+    base = dataclasses.replace(params, offsets=None)
+    v = base.vertices(canonical=True)
+    w = np.ones(len(v)) if weights is None else np.clip(np.asarray(weights, np.float64), 0, 1)
+    r = np.asarray(target, np.float64) - v
+    n = np.linalg.norm(r, axis=1, keepdims=True)
+    r = r * np.minimum(1.0, max_offset / np.maximum(n, 1e-12))
+    w = np.where(np.isfinite(r).all(1), w, 0.0)
+    r = np.nan_to_num(r)
+    lap = geometry.uniform_laplacian(len(v), body.faces())
+    a = (sp.diags(w + 1e-6) + smooth * (lap.T @ lap)).tocsc()
+    d = splu(a).solve(w[:, None] * r)
+    rest_off = np.linalg.solve(skinning_rotations(base), d[..., None])[..., 0]
+    out = dataclasses.replace(params, offsets=rest_off)
+    out.info = {**params.info, "offsets": {"smooth": smooth, "mean_offset_m": float(np.linalg.norm(rest_off, axis=1).mean())}}
+    return out
+
+
+def skinning_rotations(params: AnnyParams) -> np.ndarray:
+    """(V, 3, 3) each vertex's linear skinning map, rest space to canonical (the Jacobian of
+    the posed vertex with respect to its rest position; Anny's skinning is linear in it)."""
+    ph, pose, rot, tr, _ = params.tensors(with_offsets=False)
+    with torch.no_grad():
+        base = forward(ph, pose, rot, tr)[0]
+    n_v = base.shape[0]
+    cols = []
+    for k in range(3):  # exact: the skinning is affine in the rest vertices
+        e = torch.zeros(1, n_v, 3, dtype=torch.float64)
+        e[..., k] = 1.0
+        with torch.no_grad():
+            cols.append(forward(ph, pose, rot, tr, e)[0] - base)
+    return torch.stack(cols, -1).numpy()  # (V, 3, 3): column k = image of unit offset e_k

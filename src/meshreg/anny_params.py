@@ -1,0 +1,233 @@
+"""Anny's parameters as one record: phenotype, pose, placement, per-vertex offsets ("Anny+D").
+
+The record is what ``meshreg fit`` writes and ``meshreg repose`` reads (JSON). Its body is
+
+    rest(phenotype) + offsets  --skinning(pose)-->  Anny frame (metres, z up, origin at the pelvis)
+    --rotation, translation-->  canonical frame  --frame.to_scan-->  the input's units and frame
+
+Pose: Anny's ``local-ref`` parameterisation as rotation vectors (J, 3), world-aligned axes at
+rest (x flexion, y ab/adduction, z twist; see :mod:`meshreg.poses`). Bone 0 (the root) stays
+at identity here; the global placement is ``rotation`` (3,) rotation vector and ``translation``
+(3,) metres, which is the same as putting that rigid transform in the root's slot.
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+
+import numpy as np
+import torch
+
+from meshreg.errors import MeshregError
+
+_WARM: list = []
+FORMAT = "meshreg-anny-params"
+NAMED_POSES = ("rest", "apose", "tpose")  # Anny's rest pose is an A-pose (arms ~48 degrees down)
+
+
+@dataclasses.dataclass
+class AnnyParams:
+    """phenotype (6,) in [0, 1]; pose (J, 3) local-ref rotation vectors; rotation (3,), translation (3,)
+    placing the Anny frame in the canonical one; offsets (V, 3) rest-space metres or None;
+    frame: the input's units/up (a :class:`meshreg.prepare.Frame` as a dict)."""
+
+    phenotype: np.ndarray
+    pose: np.ndarray
+    rotation: np.ndarray
+    translation: np.ndarray
+    offsets: np.ndarray | None = None
+    frame: dict = dataclasses.field(default_factory=lambda: {"scale": 1.0, "rotation": np.eye(3).tolist(), "units": "m", "up": "z"})
+    info: dict = dataclasses.field(default_factory=dict)
+    residual_mm: np.ndarray | None = dataclasses.field(default=None, repr=False, compare=False)  # (V,) not saved
+
+    @classmethod
+    def neutral(cls) -> "AnnyParams":
+        from meshreg import body
+
+        m = body.anny_model()
+        return cls(np.full(len(m.phenotype_labels), 0.5), np.zeros((m.bone_count, 3)), np.zeros(3), np.zeros(3))
+
+    # ---- the body -------------------------------------------------------------------------
+    def vertices(self, canonical: bool = False, with_offsets: bool = True) -> np.ndarray:
+        """(V, 3) the body in the input's units and frame (or the canonical frame, metres)."""
+        with torch.no_grad():
+            v = forward(*self.tensors(with_offsets))[0].numpy()
+        return v if canonical else self.to_frame().to_scan(v)
+
+    def rest_vertices(self) -> np.ndarray:
+        """(V, 3) the fitted phenotype at rest in Anny's own frame (metres), no offsets."""
+        from meshreg import body
+
+        return body.pose_bodies(self.phenotype[None])[0]
+
+    def tensors(self, with_offsets: bool = True):
+        t = lambda a: torch.as_tensor(np.asarray(a, np.float64))[None]
+        off = t(self.offsets) if (with_offsets and self.offsets is not None) else None
+        return t(self.phenotype), t(self.pose), t(self.rotation), t(self.translation), off
+
+    def to_frame(self):
+        from meshreg.prepare import Frame
+
+        f = self.frame
+        return Frame(float(f["scale"]), np.asarray(f["rotation"], np.float64), f["units"], f["up"])
+
+    def measurements(self) -> dict:
+        """Anny's anthropometry on the fitted phenotype at rest (no offsets): metres, m^3, kg."""
+        from anny import Anthropometry
+
+        from meshreg import body
+
+        v = torch.as_tensor(self.rest_vertices())[None]
+        with torch.no_grad():
+            out = Anthropometry(body.anny_model())(v)
+        names = {"height": "height_m", "waist_circumference": "waist_circumference_m", "volume": "volume_m3",
+                 "mass": "mass_kg", "bmi": "bmi"}
+        return {names[k]: round(float(val[0]), 4) for k, val in out.items()}
+
+    # ---- re-posing ------------------------------------------------------------------------
+    def reposed(self, pose: "str | AnnyParams") -> "AnnyParams":
+        """The same body (phenotype, offsets, placement) in a named pose or another record's pose."""
+        if isinstance(pose, AnnyParams):
+            if pose.pose.shape != self.pose.shape:
+                raise MeshregError("the pose file has a different number of bones")
+            new = pose.pose.copy()
+        else:
+            new = named_pose(pose, self.phenotype)
+        return dataclasses.replace(self, pose=new, info={**self.info, "reposed_to": pose if isinstance(pose, str) else "file"})
+
+    # ---- JSON -----------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        from meshreg import body
+
+        m = body.anny_model()
+        d = {
+            "format": FORMAT,
+            "version": 1,
+            "anny_version": _anny_version(),
+            "phenotype": dict(zip(m.phenotype_labels, np.round(self.phenotype, 6).tolist())),
+            "pose_local_ref_rotvec": {b: np.round(r, 6).tolist() for b, r in zip(m.bone_labels, self.pose)},
+            "rotation_rotvec": np.round(self.rotation, 8).tolist(),
+            "translation_m": np.round(self.translation, 8).tolist(),
+            "frame": {**self.frame, "rotation": np.asarray(self.frame["rotation"]).tolist()},
+            "offsets_m": None if self.offsets is None else np.round(self.offsets, 5).tolist(),
+            "info": self.info,
+        }
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "AnnyParams":
+        from meshreg import body
+
+        m = body.anny_model()
+        try:
+            if d.get("format") != FORMAT:
+                raise ValueError(f"not a {FORMAT} file")
+            ph = np.array([float(d["phenotype"][k]) for k in m.phenotype_labels])
+            pose = np.zeros((m.bone_count, 3))
+            for b, r in d["pose_local_ref_rotvec"].items():
+                if b not in m.bone_labels:
+                    raise ValueError(f"unknown bone '{b}'")
+                pose[m.bone_labels.index(b)] = np.asarray(r, np.float64).reshape(3)
+            rot = np.asarray(d["rotation_rotvec"], np.float64).reshape(3)
+            tr = np.asarray(d["translation_m"], np.float64).reshape(3)
+            off = d.get("offsets_m")
+            off = None if off is None else np.asarray(off, np.float64).reshape(-1, 3)
+            frame = dict(d["frame"])
+            frame["scale"] = float(frame["scale"])
+            frame["rotation"] = np.asarray(frame["rotation"], np.float64).reshape(3, 3).tolist()
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            raise MeshregError(f"not a valid parameter file: {e}") from None
+        n_v = len(body.rest_vertices())
+        arrays = [ph, pose, rot, tr] + ([] if off is None else [off])
+        if not all(np.isfinite(a).all() for a in arrays):
+            raise MeshregError("not a valid parameter file: non-finite values")
+        if ((ph < 0) | (ph > 1)).any():
+            raise MeshregError("not a valid parameter file: phenotype values must lie in [0, 1]")
+        if off is not None and len(off) != n_v:
+            raise MeshregError(f"not a valid parameter file: {len(off)} offsets for {n_v} vertices")
+        if frame["scale"] <= 0 or not np.isfinite(frame["scale"]):
+            raise MeshregError("not a valid parameter file: bad frame scale")
+        return cls(ph, pose, rot, tr, off, frame, dict(d.get("info", {})))
+
+
+def save_params(params: AnnyParams, path) -> None:
+    from meshreg.io_utils import save_json
+
+    save_json(path, params.to_dict())
+
+
+def load_params(path) -> AnnyParams:
+    try:
+        with open(path) as f:
+            d = json.load(f)
+    except FileNotFoundError:
+        raise MeshregError(f"no such file: {path}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise MeshregError(f"cannot read parameter file {path}: {type(e).__name__}") from None
+    if not isinstance(d, dict):
+        raise MeshregError(f"not a valid parameter file: {path}")
+    return AnnyParams.from_dict(d)
+
+
+def named_pose(name: str, phenotype=None) -> np.ndarray:
+    """(J, 3) local-ref rotation vectors of ``rest``/``apose`` (Anny's rest) or ``tpose`` (upper arms
+    raised to horizontal, measured on this phenotype's rest skeleton)."""
+    from meshreg import body
+
+    m = body.anny_model()
+    pose = np.zeros((m.bone_count, 3))
+    if name in ("rest", "apose"):
+        return pose
+    if name != "tpose":
+        raise MeshregError(f"unknown pose '{name}'; choose one of {', '.join(NAMED_POSES)} or a parameter file")
+    ph = np.full(len(m.phenotype_labels), 0.5) if phenotype is None else np.asarray(phenotype, np.float64)
+    with torch.no_grad(), body._quiet():
+        out = m(pose_parameters=body.identity_pose(1), phenotype_kwargs=torch.as_tensor(ph)[None])
+    heads = out["bone_poses"][0, :, :3, 3].numpy()
+    for side, sign in ((".L", 1.0), (".R", -1.0)):
+        a, b = m.bone_labels.index("upperarm01" + side), m.bone_labels.index("lowerarm01" + side)
+        d = heads[b] - heads[a]
+        down = np.arctan2(-d[2], np.hypot(d[0], d[1]))  # angle below horizontal
+        pose[a, 1] = -sign * down  # -y raises the left arm sideways; mirrored on the right
+    return pose
+
+
+def forward(phenotype, pose, rotation, translation, offsets=None) -> torch.Tensor:
+    """Differentiable Anny+D: (B, 6), (B, J, 3), (B, 3), (B, 3), (B, V, 3) or None -> (B, V, 3) metres.
+
+    The root's rotation vector in ``pose`` is ignored (the placement is rotation/translation).
+    """
+    import roma
+
+    from meshreg import body
+
+    m = body.anny_model()
+    b = pose.shape[0]
+    _, ph, lc, fa = m.get_tensor_inputs(None, phenotype.to(m.dtype), None, None)
+    coeffs = m._get_phenotype_blendshape_coefficients(ph, lc, fa)
+    rest = m.get_rest_model(coeffs)
+    rest_v = rest["rest_vertices"].expand(b, -1, -1)
+    if offsets is not None:
+        rest_v = rest_v + offsets
+    rot = roma.rotvec_to_rotmat(pose.to(m.dtype))  # (B, J, 3, 3)
+    glob = roma.rotvec_to_rotmat(rotation.to(m.dtype))  # (B, 3, 3)
+    top = torch.cat([torch.cat([glob[:, None], rot[:, 1:]], 1),
+                     torch.cat([translation.to(m.dtype)[:, None], torch.zeros_like(pose[:, 1:])], 1)[..., None]], -1)
+    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=m.dtype).expand(b, pose.shape[1], 1, 4)
+    mats = torch.cat([top, bottom], -2)  # (B, J, 4, 4)
+    quiet = body._quiet() if not _WARM else contextlib.nullcontext()  # warp prints on its first call
+    with quiet:
+        transforms, _ = m.get_bone_transforms(mats, rest["rest_bone_poses"])
+        out = m.get_skinned_vertices(rest_v, transforms)
+    _WARM.append(True)
+    return out
+
+
+def _anny_version() -> str:
+    try:
+        import importlib.metadata
+
+        return importlib.metadata.version("anny")
+    except Exception:
+        return "unknown"
