@@ -81,7 +81,7 @@ def test_cli_register_end_to_end(synth_case, tmp_path):
     v2v = np.linalg.norm(np.asarray(fit.vertices) - gt, axis=1).mean() * 1000
     assert v2v < 25.0, v2v
     rep = json.loads((tmp_path / "r.json").read_text())
-    assert {"prepare", "prealign", "nicp", "total"} <= set(rep["timings_s"])
+    assert {"prepare", "lvd", "anny_fit", "nicp", "total"} <= set(rep["timings_s"])
     assert (tmp_path / "r.png").stat().st_size > 10_000
 
 

@@ -42,8 +42,10 @@ class FitOptions:
     limit_weight: float = 0.05
     rest_weight: float = 2e-4
     phenotype_prior: float = 2e-5
-    scan_rounds: int = 4
+    scan_rounds: int = 12
     scan_iters: int = 15
+    scan_corr_weight: float = 0.1
+    scan_corr_rounds: float = 3  # rounds over which the pull toward the correspondences fades out
     offset_smooth: float = 4.0
 
     def as_dict(self) -> dict:
@@ -145,7 +147,7 @@ def _robust(r2, sigma):
     return sigma**2 * torch.log1p(r2 / sigma**2)
 
 
-AGES, HEIGHTS = (0.1, 0.3, 0.5, 0.75, 1.0), (0.0, 0.33, 0.67, 1.0)
+AGES, HEIGHTS = (0.1, 0.35, 0.65, 1.0), (0.0, 0.5, 1.0)
 
 
 def initial_params(target: np.ndarray, weights: np.ndarray, frame: dict | None = None) -> AnnyParams:
@@ -207,7 +209,8 @@ def procrustes_pose(params: AnnyParams, target: np.ndarray, weights: np.ndarray,
     rest_poses = out["rest_bone_poses"][0].numpy()
     rest_v = out["rest_vertices"][0].numpy()
     heads = rest_poses[:, :3, 3]
-    wb = _bone_weights() * np.asarray(weights, np.float64)[:, None]  # (V, J)
+    weights = np.asarray(weights, np.float64)
+    per_bone = _bone_vertices()
     lo, hi = limit_arrays()
     max_angle = np.where(np.isfinite(lo).all(1), np.maximum(np.abs(lo), np.abs(hi)).max(1, initial=0) + np.deg2rad(25),
                          np.deg2rad(60))
@@ -219,11 +222,11 @@ def procrustes_pose(params: AnnyParams, target: np.ndarray, weights: np.ndarray,
     for j in range(1, len(heads)):
         p = m.bone_parents[j]
         head = delta[p, :3, :3] @ heads[j] + delta[p, :3, 3]
-        w = wb[:, j]
+        sel, bw = per_bone[j]
+        w = bw * weights[sel]
         rot = delta[p, :3, :3]
         if w.sum() > min_weight:
-            sel = w > 1e-4
-            h = ((rest_v[sel] - heads[j]) * w[sel, None]).T @ (target[sel] - head)
+            h = ((rest_v[sel] - heads[j]) * w[:, None]).T @ (target[sel] - head)
             u, _, vt = np.linalg.svd(h)
             cand = vt.T @ np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))]) @ u.T
             local = np.arccos(np.clip((np.trace(delta[p, :3, :3].T @ cand) - 1) / 2, -1, 1))
@@ -278,6 +281,17 @@ def phenotype_gauss_newton(params: AnnyParams, target: np.ndarray, weights: np.n
         delta = np.linalg.solve(a.T @ a + lam * np.eye(6), a.T @ b - opts.phenotype_prior * irls.sum() * (ph - 0.5))
         ph = np.clip(ph + np.clip(delta, -max_step, max_step), 0.0, 1.0)
     return best[1]
+
+
+@functools.lru_cache(maxsize=1)
+def _bone_vertices() -> list:
+    """Per bone: (vertex indices (K,), skinning weights (K,)) of the vertices it moves."""
+    wb = _bone_weights()
+    out = []
+    for j in range(wb.shape[1]):
+        sel = np.flatnonzero(wb[:, j] > 1e-4)
+        out.append((sel, wb[sel, j]))
+    return out
 
 
 def fit_correspondences(target: np.ndarray, weights: np.ndarray | None = None, opts: FitOptions | None = None,
@@ -335,20 +349,25 @@ def fit_correspondences(target: np.ndarray, weights: np.ndarray | None = None, o
 
 def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.ndarray | None = None,
                    weights: np.ndarray | None = None, opts: FitOptions | None = None,
-                   deadline: Deadline | None = None) -> AnnyParams:
+                   deadline: Deadline | None = None, normals: np.ndarray | None = None) -> AnnyParams:
     """ICP rounds of the parametric body on scan points (N, 3), canonical metres.
 
-    Each round matches scan points to their nearest body vertices and body vertices to their
-    nearest scan points (within 5 cm; unseen parts of a partial scan stay unmatched), then runs
-    L-BFGS on pose, phenotype and placement. ``correspondences`` (V, 3) with ``weights`` (V,), a
-    registration's, keep a weak pull that stops the body from sliding along limbs.
+    Each round matches scan points to their nearest body vertices (point to point) and body
+    vertices to their nearest scan points within 5 cm (point to plane along the scan's
+    ``normals`` (N, 3) when given; unseen parts of a partial scan stay unmatched), then runs
+    L-BFGS on pose, phenotype and placement. ``correspondences`` (V, 3) with ``weights`` (V,)
+    (a registration's or LVD's) pull the body at first and fade out over ``scan_corr_rounds``.
+    Measured on 6 held-out scans from an LVD start: 4 rounds point to point 19.8 mm after NICP,
+    12 rounds point to plane 10.5 mm.
     """
     opts = opts or FitOptions()
     deadline = deadline or Deadline()
     prob = _Problem(params, opts)
     rng = np.random.default_rng(0)
-    pts = points[rng.choice(len(points), min(len(points), 8000), replace=False)]
+    pick = rng.choice(len(points), min(len(points), 8000), replace=False)
+    pts = points[pick]
     p_t = torch.as_tensor(pts)
+    n_t = None if normals is None else torch.as_tensor(normals[pick])
     tree = cKDTree(pts)
     everything = np.arange(1, prob.pose.shape[0])
     corr = None if correspondences is None else (torch.as_tensor(correspondences), torch.as_tensor(
@@ -365,11 +384,16 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
         ok_t = torch.as_tensor(np.flatnonzero(ok))
         sig = opts.sigma
 
+        cw = opts.scan_corr_weight * max(0.0, 1.0 - r / max(1.0, opts.scan_corr_rounds))
+
         def loss(body):
             e = _robust((body[nv] - p_t).square().sum(-1), sig).mean()
-            e = e + _robust((body[ok_t] - p_t[npt]).square().sum(-1), sig).mean() if len(ok_t) else e
-            if corr is not None:
-                e = e + 0.1 * (corr[1] * _robust((body - corr[0]).square().sum(-1), sig)).sum() / corr[1].sum().clamp_min(1e-9)
+            if len(ok_t):
+                diff = body[ok_t] - p_t[npt]
+                r2 = diff.square().sum(-1) if n_t is None else (diff * n_t[npt]).sum(-1).square() + 0.1 * diff.square().sum(-1)
+                e = e + _robust(r2, sig).mean()
+            if corr is not None and cw > 0:
+                e = e + cw * (corr[1] * _robust((body - corr[0]).square().sum(-1), sig)).sum() / corr[1].sum().clamp_min(1e-9)
             return e
 
         val = prob.run(loss, ["u", "rot", "trans", "pose"], everything, opts.scan_iters)

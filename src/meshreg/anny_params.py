@@ -72,6 +72,16 @@ class AnnyParams:
         f = self.frame
         return Frame(float(f["scale"]), np.asarray(f["rotation"], np.float64), f["units"], f["up"])
 
+    def joints(self, canonical: bool = False) -> np.ndarray:
+        """(J, 3) posed bone heads (the skeleton, in Anny's bone order), in the input's units and frame."""
+        from meshreg import body
+
+        ph, pose, rot, tr, _ = self.tensors(with_offsets=False)
+        with torch.no_grad(), body._quiet():
+            out = body.anny_model()(pose_parameters=pose_matrices(pose, rot, tr), phenotype_kwargs=ph)
+        j = out["bone_poses"][0, :, :3, 3].numpy()
+        return j if canonical else self.to_frame().to_scan(j)
+
     def measurements(self) -> dict:
         """Anny's anthropometry on the fitted phenotype at rest (no offsets): metres, m^3, kg."""
         from anny import Anthropometry
@@ -198,8 +208,6 @@ def forward(phenotype, pose, rotation, translation, offsets=None) -> torch.Tenso
 
     The root's rotation vector in ``pose`` is ignored (the placement is rotation/translation).
     """
-    import roma
-
     from meshreg import body
 
     m = body.anny_model()
@@ -209,19 +217,31 @@ def forward(phenotype, pose, rotation, translation, offsets=None) -> torch.Tenso
     rest = m.get_rest_model(coeffs)
     rest_v = rest["rest_vertices"].expand(b, -1, -1)
     if offsets is not None:
-        rest_v = rest_v + offsets
-    rot = roma.rotvec_to_rotmat(pose.to(m.dtype))  # (B, J, 3, 3)
-    glob = roma.rotvec_to_rotmat(rotation.to(m.dtype))  # (B, 3, 3)
-    top = torch.cat([torch.cat([glob[:, None], rot[:, 1:]], 1),
-                     torch.cat([translation.to(m.dtype)[:, None], torch.zeros_like(pose[:, 1:])], 1)[..., None]], -1)
-    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=m.dtype).expand(b, pose.shape[1], 1, 4)
-    mats = torch.cat([top, bottom], -2)  # (B, J, 4, 4)
+        rest_v = rest_v + offsets.to(m.dtype)
+    mats = pose_matrices(pose, rotation, translation)
     quiet = body._quiet() if not _WARM else contextlib.nullcontext()  # warp prints on its first call
     with quiet:
         transforms, _ = m.get_bone_transforms(mats, rest["rest_bone_poses"])
         out = m.get_skinned_vertices(rest_v, transforms)
-    _WARM.append(True)
+    if not _WARM:
+        _WARM.append(True)
     return out
+
+
+def pose_matrices(pose, rotation, translation) -> torch.Tensor:
+    """(B, J, 3), (B, 3), (B, 3) -> (B, J, 4, 4) Anny local-ref transforms, the placement in the root's slot."""
+    import roma
+
+    from meshreg import body
+
+    m = body.anny_model()
+    b = pose.shape[0]
+    rot = roma.rotvec_to_rotmat(pose.to(m.dtype))  # (B, J, 3, 3)
+    glob = roma.rotvec_to_rotmat(rotation.to(m.dtype))  # (B, 3, 3)
+    top = torch.cat([torch.cat([glob[:, None], rot[:, 1:]], 1),
+                     torch.cat([translation.to(m.dtype)[:, None], torch.zeros_like(pose[:, 1:], dtype=m.dtype)], 1)[..., None]], -1)
+    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=m.dtype).expand(b, pose.shape[1], 1, 4)
+    return torch.cat([top, bottom], -2)
 
 
 def _anny_version() -> str:

@@ -13,7 +13,6 @@ from meshreg.scan import Scan, load_scan
 from meshreg.template import Template, load_template
 
 METHODS = ("nicp", "lvd", "hybrid")
-LVD_LANDMARKS = 400  # LVD vertices (spread by FPS, confident ones) that steer NICP in the hybrid
 
 
 def register(
@@ -30,8 +29,8 @@ def register(
 ) -> Registration:
     """Fit ``template`` to ``scan``; the result is in the scan's own units and frame.
 
-    method: ``nicp``, ``lvd`` or ``hybrid`` (LVD then NICP); default hybrid for the Anny
-    template and nicp for any other.
+    method: ``nicp``, ``lvd`` or ``hybrid`` (LVD, Anny's parametric fit, then NICP; see
+    :mod:`meshreg.methods.hybrid`); default hybrid for the Anny template and nicp for any other.
     scan: a :class:`Scan` or a file path. template: ``"anny"``, a mesh path or a Template.
     landmarks: a JSON path, or (idx (L,), points (L, 3)) in the scan's units and frame.
     options: method options (:class:`~meshreg.methods.nicp.NicpOptions` for ``nicp``).
@@ -91,24 +90,20 @@ def _register(scan, template, method, landmarks, units, up, options, progress, s
 
     t = time.perf_counter()
     model = load_model()
-    lvd_verts, lvd_conf, lvd_info = predict(model, target.points, tmpl)
-    timings["lvd"] = time.perf_counter() - t
-    deadline.check("LVD")
+    timings["lvd_load"] = time.perf_counter() - t
     if method == "lvd":
+        t = time.perf_counter()
+        lvd_verts, lvd_conf, lvd_info = predict(model, target.points, tmpl)
+        timings["lvd"] = time.perf_counter() - t
+        deadline.check("LVD")
         return _finish(scan, frame, tmpl, target, lvd_verts, lvd_conf, None, method,
                        [{"lvd_mean_step": m} for m in lvd_info["mean_step"]], timings, {"lvd": model.cfg.as_dict()},
                        {"lvd": lvd_info}, t0, lm), target, frame
-    # hybrid: NICP steered by LVD's confident vertices (and the user's landmarks), and NICP alone
-    # (with the user's landmarks); the fit that explains the scan better (fit_score) wins
-    lm_lvd = _merge_landmarks(lm, *_lvd_landmarks(lvd_verts, lvd_conf))
-    fits = {"lvd_steered": _nicp_pipeline(tmpl, target, lm_lvd, opts, seed, progress, deadline, timings, "steered_"),
-            "nicp": _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings)}
-    scores = {k: fit_score(f["result"][0], target.points) for k, f in fits.items()}
-    best = min(scores, key=scores.get)
-    fit = fits[best]
-    align_info = {**fit["align"], "lvd": lvd_info, "hybrid_scores": scores, "hybrid_choice": best}
+    from meshreg.methods import hybrid
+
+    fit = hybrid.run(tmpl, target, model, opts, lm, seed, progress, deadline, timings)
     return _finish(scan, frame, fit["template"], target, *fit["result"], method, fit["history"], timings,
-                   {**opts.as_dict(), "lvd": model.cfg.as_dict()}, align_info, t0, fit["landmarks"]), target, frame
+                   {**opts.as_dict(), "lvd": model.cfg.as_dict()}, fit["align"], t0, fit["landmarks"]), target, frame
 
 
 def _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings, prefix=""):
@@ -172,23 +167,6 @@ def _finish(scan, frame, tmpl, target, verts_c, conf, match, method, history, ti
             "landmarks": 0 if lm is None else int(len(lm[0])),
         },
     )
-
-
-def _lvd_landmarks(verts, conf, count=LVD_LANDMARKS, min_conf=0.3):
-    """(idx (L,), points (L, 3)): confident LVD vertices from a fixed, evenly spread set."""
-    from meshreg.synth import landmark_vertices
-
-    idx = landmark_vertices(count)
-    idx = idx[conf[idx] > min_conf]
-    return idx, verts[idx]
-
-
-def _merge_landmarks(user, idx, pts):
-    """User landmarks (first, kept) and LVD landmarks on other vertices."""
-    if user is None:
-        return idx, pts
-    other = ~np.isin(idx, user[0])
-    return np.r_[user[0], idx[other]], np.vstack([user[1], pts[other]])
 
 
 def run_nicp(tmpl: Template, target, sim, opts, lm, progress=False, deadline=None):

@@ -1,0 +1,108 @@
+"""The hybrid method for the Anny template: LVD, then Anny's parametric fit, then NICP.
+
+1. LVD predicts every vertex (and a confidence) on the scan, and again on the scan turned
+   180 degrees about the vertical (test-time augmentation: LVD's typical failure is a
+   front/back or left/right confusion, which the turned view often does not share); and,
+   when neither explains the scan well, on the scan turned 90 and 270 degrees.
+2. Each prediction is explained by Anny's pose and phenotype (:mod:`meshreg.anny_fit`,
+   confidence-weighted, robust): a body model cannot follow LVD's local errors.
+3. The better-explaining body (``fit_score`` on the scan) is refined on the scan's surface
+   (ICP rounds on the parametric body) and NICP, started from that posed body with its
+   stiffest levels skipped, brings it onto the surface.
+4. If even the best body explains the scan badly (``FALLBACK_SCORE``), NICP alone runs
+   too and the better fit wins.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from meshreg.align import Similarity
+
+FALLBACK_SCORE = 0.035  # metres: above this fit_score of the refined body, NICP alone also runs
+SKIP_LEVELS = 2  # NICP stiffness levels skipped when starting from the fitted body
+FIT_ITERS = (10, 20, 30)
+FIRST_VIEWS = (0.0, 180.0)  # degrees about the vertical
+EXTRA_VIEWS = (90.0, 270.0)  # only when the first views explain the scan badly
+
+
+def turned(points: np.ndarray, degrees: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(points turned about the vertical through their centroid, rotation (3, 3), centre (3,))."""
+    a = np.deg2rad(degrees)
+    rot = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    c = points.mean(axis=0)
+    return (points - c) @ rot.T + c, rot, c
+
+
+def lvd_view(model, points: np.ndarray, tmpl, degrees: float):
+    """LVD on the scan turned by ``degrees``: vertices (V, 3) back in the scan's frame, confidence (V,), info."""
+    from meshreg.methods.lvd.infer import predict
+
+    if degrees == 0:
+        return predict(model, points, tmpl)
+    tp, rot, c = turned(points, degrees)
+    v, conf, info = predict(model, tp, tmpl)
+    return (v - c) @ rot + c, conf, info
+
+
+def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
+    """The hybrid on a prepared target (canonical frame). Returns the dict of ``api._nicp_pipeline``
+    (template, result, history, align, landmarks) plus ``lvd`` info."""
+    from meshreg import anny_fit
+    from meshreg.api import _nicp_pipeline, fit_score, run_nicp
+
+    fo = anny_fit.FitOptions(iters=FIT_ITERS)
+    fits = {}
+
+    predictions = {}
+
+    def try_views(views):
+        for deg in views:
+            if deg not in predictions:
+                t = time.perf_counter()
+                predictions[deg] = lvd_view(model, target.points, tmpl, deg)
+                timings["lvd"] = timings.get("lvd", 0.0) + time.perf_counter() - t
+                deadline.check("LVD")
+            v, conf, _ = predictions[deg]
+            t = time.perf_counter()
+            params = anny_fit.fit_correspondences(v, conf, fo, deadline=deadline)
+            fits[deg] = [fit_score(params.vertices(canonical=True), target.points), params, v, conf, None]
+            timings["anny_fit"] = timings.get("anny_fit", 0.0) + time.perf_counter() - t
+        best = min(fits, key=lambda k: fits[k][0])
+        if fits[best][4] is None:  # refine the best on the scan's surface
+            t = time.perf_counter()
+            _, params, v, conf, _ = fits[best]
+            params = anny_fit.refine_to_scan(params, target.points, v, conf, fo, deadline, target.normals)
+            body_v = params.vertices(canonical=True)
+            fits[best][4] = (fit_score(body_v, target.points), params, body_v)
+            timings["anny_refine"] = timings.get("anny_refine", 0.0) + time.perf_counter() - t
+        return fits[best][4]
+
+    body_score, params, body_v = try_views(FIRST_VIEWS)
+    if body_score > FALLBACK_SCORE:  # LVD's start looks wrong: ask it from two more directions
+        body_score, params, body_v = try_views(EXTRA_VIEWS)
+    t = time.perf_counter()
+    start = tmpl.with_vertices(body_v)
+    short = dataclasses.replace(opts, stiffness=tuple(opts.stiffness[SKIP_LEVELS:]) or opts.stiffness)
+    ident = Similarity(1.0, np.eye(3), np.zeros(3))
+    verts, c, match, history = run_nicp(start, target, ident, short, lm, progress, deadline)
+    timings["nicp"] = time.perf_counter() - t
+    name = lambda k: f"{k:g}deg"
+    info = {"lvd_view": name(min(fits, key=lambda k: fits[k][0])), "lvd": predictions[0.0][2],
+            "anny_fit_scores": {name(k): round(f[0], 5) for k, f in fits.items()},
+            "anny_body_score": round(body_score, 5), "anny_phenotype": params.phenotype.round(4).tolist()}
+    result = {"template": start, "result": (verts, c, match), "history": history, "align": info, "landmarks": lm}
+    score = fit_score(verts, target.points)
+    info["hybrid_scores"] = {"anny": round(score, 5)}
+    info["hybrid_choice"] = "anny"
+    if body_score > FALLBACK_SCORE:  # still wrong: try NICP alone as well
+        alone = _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings, "fallback_")
+        s_alone = fit_score(alone["result"][0], target.points)
+        info["hybrid_scores"]["nicp"] = round(s_alone, 5)
+        if s_alone < score:
+            info["hybrid_choice"] = "nicp"
+            alone["align"] = {**alone["align"], **info}
+            return alone
+    return result

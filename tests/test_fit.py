@@ -1,0 +1,234 @@
+"""The Anny fit (issue 6): the forward model, parameter recovery, the pose prior, re-posing,
+Anny+D offsets, the parameter file, and the fit/repose CLI."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from meshreg.errors import MeshregError
+
+
+def _truth(seed, wideness=0.35, units_scale=1.0):
+    """An AnnyParams drawn like the synthetic data: phenotype, pose within limits, any facing."""
+    import roma
+
+    from meshreg import body, poses
+    from meshreg.anny_params import AnnyParams
+
+    rng = np.random.default_rng(seed)
+    angles = poses.sample_pose_angles(rng, wideness)
+    rot = poses.angles_to_pose(angles, body.bone_labels())[0, :, :3, :3]
+    pose = roma.rotmat_to_rotvec(rot).numpy()
+    return AnnyParams(rng.uniform(0, 1, 6), pose, np.r_[0.0, 0.0, rng.uniform(-np.pi, np.pi)], rng.normal(0, 0.3, 3)), angles
+
+
+def _angle_deg(a, b):
+    import roma
+
+    ra, rb = roma.rotvec_to_rotmat(torch.as_tensor(a)), roma.rotvec_to_rotmat(torch.as_tensor(b))
+    r = ra.transpose(-1, -2) @ rb
+    return np.degrees(np.arccos(np.clip((r.diagonal(dim1=-2, dim2=-1).sum(-1).numpy() - 1) / 2, -1, 1)))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_forward_is_anny(anny, dtype):
+    """Our differentiable forward (placement in the root's slot) reproduces Anny's own output."""
+    from meshreg import body
+    from meshreg.anny_params import forward, pose_matrices
+
+    truth, _ = _truth(1, 0.8)
+    ph, pose, rot, tr, _ = truth.tensors()
+    ref = body.pose_bodies(truth.phenotype[None], pose_matrices(pose, rot, tr))[0]
+    out = forward(ph.to(dtype), pose.to(dtype), rot.to(dtype), tr.to(dtype))[0].numpy()
+    assert np.abs(out - ref).max() < (1e-4 if dtype == torch.float32 else 1e-9)
+
+
+def test_gradients_finite_on_degenerate_input(anny):
+    """A target collapsed to one point (and one full of NaN) gives finite gradients and a finite fit."""
+    from meshreg.anny_fit import FitOptions, _Problem, _robust, fit_correspondences
+    from meshreg.anny_params import AnnyParams
+
+    prob = _Problem(AnnyParams.neutral(), FitOptions())
+    loss = _robust((prob.body() - torch.zeros(3, dtype=torch.float64)).square().sum(-1), 0.03).mean() + prob.prior()
+    loss.backward()
+    assert all(torch.isfinite(t.grad).all() for t in (prob.u, prob.pose, prob.rot, prob.trans))
+    target = np.full((13718, 3), np.nan)
+    target[:5000] = 0.1
+    p = fit_correspondences(target, opts=FitOptions(iters=(2, 2, 2), alternations=1))
+    assert np.isfinite(p.vertices()).all() and ((p.phenotype >= 0) & (p.phenotype <= 1)).all()
+
+
+def test_fit_recovers_a_generated_mesh(anny):
+    """Fitting a mesh Anny generated recovers the mesh, the pose and (roughly) the phenotype."""
+    from meshreg import body
+    from meshreg.anny_fit import fit_correspondences
+
+    truth, angles = _truth(11, 0.35)
+    target = truth.vertices(canonical=True)
+    fit = fit_correspondences(target)
+    v2v_mm = np.linalg.norm(fit.vertices(canonical=True) - target, axis=1).mean() * 1000
+    assert v2v_mm < 8.0, v2v_mm  # measured 2-6 mm on such bodies
+    moved = [body.bone_labels().index(b) for b in angles]
+    err = _angle_deg(fit.pose[moved], truth.pose[moved])
+    assert np.median(err) < 6.0, np.median(err)
+    assert np.abs(fit.phenotype - truth.phenotype).mean() < 0.2
+    assert _angle_deg(fit.rotation, truth.rotation) < 5.0  # the pelvis tilt trades with the hips and spine
+
+
+def test_pose_prior_keeps_joints_within_limits(anny):
+    """Knees and elbows bent the impossible way in the target stay (nearly) within their limits."""
+    from meshreg import body
+    from meshreg.anny_fit import fit_correspondences, limit_arrays
+    from meshreg.anny_params import AnnyParams
+
+    labels = body.bone_labels()
+    impossible = AnnyParams.neutral()
+    for bone, axis, deg in (("lowerleg01.L", 0, -40), ("lowerleg01.R", 0, -40), ("lowerarm01.L", 0, 40), ("lowerarm01.R", 0, 40)):
+        impossible.pose[labels.index(bone), axis] = np.deg2rad(deg)
+    fit = fit_correspondences(impossible.vertices(canonical=True))
+    lo, hi = limit_arrays()
+    slack = np.deg2rad(4.0)
+    limited = np.isfinite(lo)
+    assert (fit.pose[limited] >= lo[limited] - slack).all() and (fit.pose[limited] <= hi[limited] + slack).all()
+    # the same fit without the prior follows the target out of range
+    from meshreg.anny_fit import FitOptions
+
+    free = fit_correspondences(impossible.vertices(canonical=True), opts=FitOptions(limit_weight=0.0))
+    assert free.pose[labels.index("lowerleg01.L"), 0] < np.deg2rad(-25)
+
+
+def test_repose_keeps_the_fitted_shape(anny):
+    """Re-posing changes the pose only: bone lengths and the rest shape stay."""
+    from meshreg import body
+
+    truth, _ = _truth(5, 0.6)
+    parents = body.anny_model().bone_parents
+    for target in ("tpose", "rest"):
+        new = truth.reposed(target)
+        a, b = truth.joints(canonical=True), new.joints(canonical=True)
+        la = np.linalg.norm(a[1:] - a[parents[1:]], axis=1)
+        lb = np.linalg.norm(b[1:] - b[parents[1:]], axis=1)
+        assert np.abs(la - lb).max() < 1e-9
+        assert np.array_equal(new.phenotype, truth.phenotype)
+    tp = truth.reposed("tpose").joints(canonical=True)
+    labels = body.bone_labels()
+    for side in (".L", ".R"):  # the T-pose's upper arms are horizontal in the body's frame
+        d = tp[labels.index("lowerarm01" + side)] - tp[labels.index("upperarm01" + side)]
+        assert abs(np.degrees(np.arcsin(d[2] / np.linalg.norm(d)))) < 1.0
+    with pytest.raises(MeshregError):
+        truth.reposed("moonwalk")
+
+
+def test_offsets_reproduce_target_and_move_with_the_body(anny):
+    """Anny+D: offsets fitted to a smoothly inflated body reproduce it, and re-pose with it."""
+    import dataclasses
+
+    from meshreg import body, geometry
+    from meshreg.anny_fit import fit_offsets
+
+    truth, _ = _truth(7, 0.35)
+    rest_n = geometry.vertex_normals(truth.rest_vertices(), body.faces())
+    inflated = dataclasses.replace(truth, offsets=0.015 * rest_n)  # 1.5 cm "clothing"
+    target = inflated.vertices(canonical=True)
+    fit = fit_offsets(truth, target, smooth=1.0)
+    err = np.linalg.norm(fit.vertices(canonical=True) - target, axis=1) * 1000
+    assert np.median(err) < 1.5 and err.mean() < 3.0, (np.median(err), err.mean())
+    moved = np.linalg.norm(fit.reposed("tpose").vertices(canonical=True) - inflated.reposed("tpose").vertices(canonical=True), axis=1)
+    assert np.median(moved) * 1000 < 2.0
+
+
+def test_params_file_round_trip_and_refusals(anny, tmp_path):
+    from meshreg.anny_params import load_params, save_params
+
+    truth, _ = _truth(3)
+    truth.frame = {"scale": 0.001, "rotation": np.eye(3).tolist(), "units": "mm", "up": "z"}
+    save_params(truth, tmp_path / "p.json")
+    back = load_params(tmp_path / "p.json")
+    assert np.abs(back.vertices() - truth.vertices()).max() < 1e-2  # mm, after rounding to 1e-6 rad
+    d = json.loads((tmp_path / "p.json").read_text())
+    bad = {"not json": "{", "a list": "[1, 2]", "wrong format": json.dumps({**d, "format": "smplx"}),
+           "phenotype out of range": json.dumps({**d, "phenotype": {**d["phenotype"], "age": 3.0}}),
+           "NaN pose": json.dumps({**d, "pose_local_ref_rotvec": {"root": [float("nan"), 0, 0]}}),
+           "unknown bone": json.dumps({**d, "pose_local_ref_rotvec": {"tail": [0, 0, 0]}}),
+           "missing key": json.dumps({k: v for k, v in d.items() if k != "translation_m"})}
+    for name, text in bad.items():
+        (tmp_path / "bad.json").write_text(text)
+        with pytest.raises(MeshregError):
+            load_params(tmp_path / "bad.json")
+
+
+def _cli(*args):
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1] / "src")}
+    return subprocess.run([sys.executable, "-m", "meshreg.cli", *args], capture_output=True, text=True, env=env)
+
+
+def test_cli_fit_and_repose(anny, tmp_path):
+    """A registration in mm (Anny's topology) -> fit -> params + mesh in mm -> repose."""
+    from meshreg import body
+    from meshreg.scan import load_scan, save_scan
+
+    truth, _ = _truth(21, 0.35)
+    reg = tmp_path / "reg.ply"
+    save_scan(reg, truth.vertices(canonical=True) * 1000.0, faces=body.faces())
+    before = reg.read_bytes()
+    r = _cli("fit", str(reg), "-o", str(tmp_path / "p.json"), "--mesh", str(tmp_path / "fit.ply"), "-q")
+    assert r.returncode == 0, r.stderr
+    assert reg.read_bytes() == before
+    fit = load_scan(tmp_path / "fit.ply").points
+    assert np.linalg.norm(fit - truth.vertices(canonical=True) * 1000, axis=1).mean() < 8.0  # mm, the input's units
+    info = json.loads((tmp_path / "p.json").read_text())["info"]
+    assert info["input"] == "registration" and info["units"] == "mm"
+    assert 0.5 < info["measurements"]["height_m"] < 2.3
+    r = _cli("repose", str(tmp_path / "p.json"), "--pose", "tpose", "-o", str(tmp_path / "t.obj"))
+    assert r.returncode == 0, r.stderr
+    t = load_scan(tmp_path / "t.obj").points
+    assert t.shape == (13718, 3) and np.ptp(t, axis=0).max() > 500  # still millimetres
+    r = _cli("repose", str(tmp_path / "p.json"), "--pose", str(tmp_path / "p.json"), "-o", str(tmp_path / "same.ply"))
+    assert r.returncode == 0, r.stderr
+    assert np.abs(load_scan(tmp_path / "same.ply").points - fit).max() < 0.05
+
+
+def test_cli_fit_raw_scan(anny, tmp_path):
+    """A raw scan is registered first, then fitted; the fitted body is close to the truth."""
+    from meshreg.synth import SynthOptions, body_case, write_case
+
+    case = body_case(4, SynthOptions(kind="points", n_points=30_000, wideness=0.2))
+    paths = write_case(case, tmp_path / "case")
+    r = _cli("fit", paths["scan"], "-o", str(tmp_path / "p.json"), "--mesh", str(tmp_path / "fit.npy"), "--offsets",
+             "--png", str(tmp_path / "fit.png"), "-q")
+    assert r.returncode == 0, r.stderr
+    fit = np.load(tmp_path / "fit.npy")
+    assert np.linalg.norm(fit - case.gt, axis=1).mean() * 1000 < 30.0
+    info = json.loads((tmp_path / "p.json").read_text())["info"]
+    assert info["input"] == "scan" and {"register", "fit", "scan_refinement", "offsets"} <= set(info["timings_s"])
+    assert (tmp_path / "fit.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("args, message", [
+    (["fit", "{missing}", "-o", "{tmp}/p.json"], "no such file"),
+    (["fit", "{garbage}", "-o", "{tmp}/p.json"], ""),
+    (["fit", "{garbage}", "-o", "{tmp}/p.txt"], ".json"),
+    (["fit", "{garbage}", "-o", "{tmp}/p.json", "--mesh", "{tmp}/m.xyz"], "mesh output"),
+    (["repose", "{garbage}", "--pose", "tpose", "-o", "{tmp}/o.ply"], "parameter file"),
+    (["repose", "{params}", "--pose", "moonwalk", "-o", "{tmp}/o.ply"], "no such file"),
+    (["repose", "{params}", "--pose", "tpose", "-o", "{params}"], "is the input"),
+])
+def test_cli_fit_refusals(anny, tmp_path, args, message):
+    """Bad input: exit 2, one line, nothing written."""
+    from meshreg.anny_params import AnnyParams, save_params
+
+    garbage = tmp_path / "garbage.json"
+    garbage.write_bytes(os.urandom(300))
+    params = tmp_path / "params.json"
+    save_params(AnnyParams.neutral(), params)
+    fill = {"missing": str(tmp_path / "nope.ply"), "garbage": str(garbage), "tmp": str(tmp_path), "params": str(params)}
+    before = set(tmp_path.iterdir())
+    r = _cli(*[a.format(**fill) for a in args])
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    assert len(r.stderr.strip().splitlines()) == 1 and message in r.stderr, r.stderr
+    assert set(tmp_path.iterdir()) == before
