@@ -1,9 +1,10 @@
 """The hybrid method for the Anny template: LVD, then Anny's parametric fit, then NICP.
 
-1. LVD predicts every vertex (and a confidence) on the scan, and again on the scan turned
-   180 degrees about the vertical (test-time augmentation: LVD's typical failure is a
-   front/back or left/right confusion, which the turned view often does not share); and,
-   when neither explains the scan well, on the scan turned 90 and 270 degrees.
+1. LVD predicts every vertex (and a confidence) on the scan; when the body explaining it
+   (step 2) fits the scan poorly, again on the scan turned 180 degrees about the vertical
+   (test-time augmentation: LVD's typical failure is a front/back or left/right confusion,
+   which the turned view often does not share); and, when the refined body (step 3) still
+   explains the scan badly, on the scan turned 90 and 270 degrees.
 2. Each prediction is explained by Anny's pose and phenotype (:mod:`meshreg.anny_fit`,
    confidence-weighted, robust): a body model cannot follow LVD's local errors.
 3. The better-explaining body (``fit_score`` on the scan) is refined on the scan's surface
@@ -24,8 +25,8 @@ from meshreg.align import Similarity
 FALLBACK_SCORE = 0.035  # metres: above this fit_score of the refined body, NICP alone also runs
 SKIP_LEVELS = 2  # NICP stiffness levels skipped when starting from the fitted body
 FIT_ITERS = (10, 20, 30)
-FIRST_VIEWS = (0.0, 180.0)  # degrees about the vertical
-EXTRA_VIEWS = (90.0, 270.0)  # only when the first views explain the scan badly
+GOOD_FIT = 0.03  # metres: a fit_score of LVD's explained body below this needs no turned view
+VIEWS = ((0.0,), (180.0,), (180.0, 90.0, 270.0))  # degrees about the vertical, tried in turn while the fit is poor
 
 
 def turned(points: np.ndarray, degrees: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -54,12 +55,12 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     from meshreg.api import _nicp_pipeline, fit_score, run_nicp
 
     fo = anny_fit.FitOptions(iters=FIT_ITERS)
-    fits = {}
-
-    predictions = {}
+    fits, predictions = {}, {}  # by view (degrees): [score, params, vertices, confidence, refined], LVD's output
 
     def try_views(views):
         for deg in views:
+            if deg in fits:
+                continue
             if deg not in predictions:
                 t = time.perf_counter()
                 predictions[deg] = lvd_view(model, target.points, tmpl, deg)
@@ -70,6 +71,8 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
             params = anny_fit.fit_correspondences(v, conf, fo, deadline=deadline)
             fits[deg] = [fit_score(params.vertices(canonical=True), target.points), params, v, conf, None]
             timings["anny_fit"] = timings.get("anny_fit", 0.0) + time.perf_counter() - t
+
+    def refine_best():
         best = min(fits, key=lambda k: fits[k][0])
         if fits[best][4] is None:  # refine the best on the scan's surface
             t = time.perf_counter()
@@ -80,9 +83,13 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
             timings["anny_refine"] = timings.get("anny_refine", 0.0) + time.perf_counter() - t
         return fits[best][4]
 
-    body_score, params, body_v = try_views(FIRST_VIEWS)
+    try_views(VIEWS[0])
+    if min(f[0] for f in fits.values()) > GOOD_FIT:  # LVD may have confused front and back
+        try_views(VIEWS[1])
+    body_score, params, body_v = refine_best()
     if body_score > FALLBACK_SCORE:  # LVD's start looks wrong: ask it from two more directions
-        body_score, params, body_v = try_views(EXTRA_VIEWS)
+        try_views(VIEWS[2])
+        body_score, params, body_v = refine_best()
     t = time.perf_counter()
     start = tmpl.with_vertices(body_v)
     short = dataclasses.replace(opts, stiffness=tuple(opts.stiffness[SKIP_LEVELS:]) or opts.stiffness)
