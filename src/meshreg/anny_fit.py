@@ -46,6 +46,7 @@ class FitOptions:
     scan_iters: int = 15
     scan_corr_weight: float = 0.1
     scan_corr_rounds: float = 3  # rounds over which the pull toward the correspondences fades out
+    scan_shape_every: int = 1  # the phenotype moves in every n-th round (the others reuse its rest model)
     offset_smooth: float = 4.0
 
     def as_dict(self) -> dict:
@@ -100,9 +101,9 @@ class _Problem:
     def phenotype(self):
         return 0.5 + 0.5 * torch.sin(self.u)
 
-    def body(self):
+    def body(self, rest=None):
         off = None if self.offsets is None else self.offsets[None]
-        return forward(self.phenotype()[None], self.pose[None], self.rot[None], self.trans[None], off)[0]
+        return forward(self.phenotype()[None], self.pose[None], self.rot[None], self.trans[None], off, rest)[0]
 
     def prior(self):
         o = self.opts
@@ -125,13 +126,19 @@ class _Problem:
         if bones is not None and len(bones):
             mask[bones] = 1.0
         tensors = [getattr(self, v) for v in variables]
+        rest = None
+        if "u" not in variables:  # the phenotype is held: its rest model once
+            from meshreg.anny_params import rest_model
+
+            with torch.no_grad():
+                rest = rest_model(self.phenotype()[None])
         opt = torch.optim.LBFGS(tensors, lr=1.0, max_iter=iters, history_size=20, line_search_fn="strong_wolfe",
                                 tolerance_grad=1e-10, tolerance_change=1e-13)
         last = [np.inf]
 
         def closure():
             opt.zero_grad()
-            loss = loss_fn(self.body()) + self.prior()
+            loss = loss_fn(self.body(rest)) + self.prior()
             loss.backward()
             if self.pose.grad is not None:
                 self.pose.grad.mul_(mask)
@@ -396,7 +403,8 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
                 e = e + cw * (corr[1] * _robust((body - corr[0]).square().sum(-1), sig)).sum() / corr[1].sum().clamp_min(1e-9)
             return e
 
-        val = prob.run(loss, ["u", "rot", "trans", "pose"], everything, opts.scan_iters)
+        variables = ["u", "rot", "trans", "pose"] if r % opts.scan_shape_every == 0 else ["rot", "trans", "pose"]
+        val = prob.run(loss, variables, everything, opts.scan_iters)
         history.append({"round": r, "loss": val, "matched_vertices": int(ok.sum())})
     out = prob.params()
     out.info["scan_refinement"] = history

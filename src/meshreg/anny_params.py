@@ -203,18 +203,27 @@ def named_pose(name: str, phenotype=None) -> np.ndarray:
     return pose
 
 
-def forward(phenotype, pose, rotation, translation, offsets=None) -> torch.Tensor:
+def rest_model(phenotype) -> dict:
+    """Anny's rest model for phenotypes (B, 6): rest_vertices (B, V, 3), rest_bone_poses (B, J, 4, 4), ..."""
+    from meshreg import body
+
+    m = body.anny_model()
+    _, ph, lc, fa = m.get_tensor_inputs(None, phenotype.to(m.dtype), None, None)
+    return m.get_rest_model(m._get_phenotype_blendshape_coefficients(ph, lc, fa))
+
+
+def forward(phenotype, pose, rotation, translation, offsets=None, rest: dict | None = None) -> torch.Tensor:
     """Differentiable Anny+D: (B, 6), (B, J, 3), (B, 3), (B, 3), (B, V, 3) or None -> (B, V, 3) metres.
 
     The root's rotation vector in ``pose`` is ignored (the placement is rotation/translation).
+    ``rest``: :func:`rest_model` of ``phenotype``, precomputed (it is 40% of the cost) when the
+    phenotype is held fixed.
     """
     from meshreg import body
 
     m = body.anny_model()
     b = pose.shape[0]
-    _, ph, lc, fa = m.get_tensor_inputs(None, phenotype.to(m.dtype), None, None)
-    coeffs = m._get_phenotype_blendshape_coefficients(ph, lc, fa)
-    rest = m.get_rest_model(coeffs)
+    rest = rest_model(phenotype) if rest is None else rest
     rest_v = rest["rest_vertices"].expand(b, -1, -1)
     if offsets is not None:
         rest_v = rest_v + offsets.to(m.dtype)

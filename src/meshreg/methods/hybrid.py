@@ -10,8 +10,9 @@
 3. The better-explaining body (``fit_score`` on the scan) is refined on the scan's surface
    (ICP rounds on the parametric body) and NICP, started from that posed body with its
    stiffest levels skipped, brings it onto the surface.
-4. If even the best body explains the scan badly (``FALLBACK_SCORE``), NICP alone runs
-   too and the better fit wins.
+4. If even the best body explains the scan badly (``FALLBACK_SCORE``), or the fitted pose is
+   close to rest (``MILD_POSE_DEG``: there NICP alone from the rest template needs no twist of
+   the limbs found and is often more exact), NICP alone runs too and the better fit wins.
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ from meshreg.align import Similarity
 FALLBACK_SCORE = 0.035  # metres: above this fit_score of the refined body, NICP alone also runs
 SKIP_LEVELS = 2  # NICP stiffness levels skipped when starting from the fitted body
 FIT_ITERS = (10, 20, 30)
+MILD_POSE_DEG = 30.0  # fitted limb rotations all below this: NICP alone also runs, the better fit wins
 GOOD_FIT = 0.03  # metres: a fit_score of LVD's explained body below this needs no turned view
 VIEWS = ((0.0,), (180.0,), (180.0, 90.0, 270.0))  # degrees about the vertical, tried in turn while the fit is poor
 
@@ -104,7 +106,11 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     score = fit_score(verts, target.points)
     info["hybrid_scores"] = {"anny": round(score, 5)}
     info["hybrid_choice"] = "anny"
-    if body_score > FALLBACK_SCORE:  # still wrong: try NICP alone as well
+    bent = float(np.degrees(np.linalg.norm(params.pose[anny_fit.bone_groups()["limbs"]], axis=1)).max())
+    info["anny_max_joint_deg"] = round(bent, 1)
+    # NICP alone from the rest template: competitive near the rest pose (no limb twist to find)
+    # and a last resort when the learned start looks wrong
+    if body_score > FALLBACK_SCORE or bent < MILD_POSE_DEG:
         alone = _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings, "fallback_")
         s_alone = fit_score(alone["result"][0], target.points)
         info["hybrid_scores"]["nicp"] = round(s_alone, 5)
