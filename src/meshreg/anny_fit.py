@@ -36,7 +36,7 @@ class FitOptions:
     limits; phenotype_prior: pull toward the mean phenotype; scan_rounds: ICP rounds on a scan;
     offset_smooth: Laplacian weight of the Anny+D offsets."""
 
-    iters: tuple = (15, 30, 80)
+    iters: tuple = (15, 40, 200)
     alternations: int = 2
     sigma: float = 0.03
     limit_weight: float = 0.05

@@ -110,7 +110,7 @@ def _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings, pr
     """Pre-alignment, Anny shape prior, NICP. Returns a dict: template, result (verts, conf, match),
     history, align info, landmarks used."""
     t = time.perf_counter()
-    sim, align_info = align.prealign(tmpl.vertices, target.points, lm, n_yaw=8 if tmpl.name == "anny" else 1,
+    sim, align_info = align.prealign(tmpl.vertices, target.points, lm, n_yaw=8 if tmpl.name.startswith("anny") else 1,
                                      rng=np.random.default_rng(seed))
     timings[prefix + "prealign"] = time.perf_counter() - t
     deadline.check("pre-alignment")

@@ -112,3 +112,25 @@ def vertex_parts() -> np.ndarray:
 
     table = np.array([part_of(n) for n in labels])
     return table[dominant]
+
+
+@functools.lru_cache(maxsize=2)
+def hand_subset(side: str = "R") -> tuple[np.ndarray, np.ndarray]:
+    """The hand of Anny's body mesh: (vertex indices (H,) into the body, faces (F, 3) into them).
+
+    Vertices whose dominant bone is the wrist, a metacarpal or a finger of that side, and the
+    faces with all three corners among them (one connected piece, open at the wrist).
+    """
+    m = anny_model()
+    labels = m.bone_labels
+    idx = m.vertex_bone_indices.numpy()
+    w = m.vertex_bone_weights.numpy()
+    dominant = idx[np.arange(len(idx)), np.argmax(w, axis=1)]
+    hand_bones = [i for i, n in enumerate(labels) if n.endswith("." + side) and n.startswith(("wrist", "finger", "metacarpal"))]
+    keep = np.isin(dominant, hand_bones)
+    f = faces()
+    f = f[keep[f].all(axis=1)]
+    used = np.unique(f)
+    remap = -np.ones(len(keep), np.int64)
+    remap[used] = np.arange(len(used))
+    return used, remap[f]

@@ -13,6 +13,9 @@ from meshreg.errors import Deadline, MeshregError
 from meshreg.scan import Scan, load_scan
 
 
+SCAN_FIT_ITERS = (15, 30, 80)  # L-BFGS iterations per stage before the scan refinement
+
+
 def is_anny_registration(scan: Scan) -> bool:
     """True when ``scan`` is a mesh in Anny's topology (a registration's output)."""
     from meshreg import body
@@ -33,6 +36,8 @@ def fit(source: Scan | str, offsets: bool = False, units: str = "auto", up: str 
     from meshreg import anny_fit, prepare
     from meshreg.api import _register
 
+    import dataclasses
+
     deadline = Deadline(max_seconds)
     opts = options or anny_fit.FitOptions()
     t0 = time.perf_counter()
@@ -49,6 +54,8 @@ def fit(source: Scan | str, offsets: bool = False, units: str = "auto", up: str 
         weights = 0.2 + 0.8 * np.clip(reg.confidence, 0, 1)  # unseen parts of a partial scan count less
         kind = "scan"
         timings["register"] = time.perf_counter() - t
+        if options is None:  # the scan refinement follows: a shorter fit to the registration will do
+            opts = dataclasses.replace(opts, iters=SCAN_FIT_ITERS)
     frame_d = {"scale": frame.scale, "rotation": frame.rotation.tolist(), "units": frame.units, "up": frame.up}
     t = time.perf_counter()
     params = anny_fit.fit_correspondences(target, weights, opts, frame=frame_d, deadline=deadline, progress=progress)

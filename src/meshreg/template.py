@@ -113,13 +113,15 @@ def embed_points(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray):
 
 
 def load_template(spec: str | os.PathLike = "anny", frame=None) -> Template:
-    """``"anny"`` (default) or a mesh file path.
+    """``"anny"`` (default), ``"anny-hand"`` (Anny's right hand, 1,602 vertices) or a mesh file path.
 
     A mesh-file template is taken to be in the scan's units and frame: pass the scan's
     :class:`~meshreg.prepare.Frame` to bring it to the canonical frame.
     """
     if str(spec) == "anny":
         return _anny_template()
+    if str(spec) == "anny-hand":
+        return _anny_hand_template()
     from meshreg.scan import load_scan
 
     scan = load_scan(spec)
@@ -140,3 +142,12 @@ def _anny_template() -> Template:
             parts=body.vertex_parts(),
             part_names=body.PART_NAMES,
         )
+
+
+@functools.lru_cache(maxsize=1)
+def _anny_hand_template() -> Template:
+    """Anny's right hand cut from the body mesh (mean phenotype, rest pose), in the body's frame."""
+    from meshreg import body
+
+    idx, faces = body.hand_subset("R")
+    return Template(vertices=body.rest_vertices()[idx].copy(), faces=faces, name="anny-hand")
