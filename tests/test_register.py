@@ -114,3 +114,23 @@ def test_cli_bad_input(synth_case, tmp_path, args):
     assert "Traceback" not in r.stderr
     assert not (tmp_path / "o.ply").exists()
     assert scan.read_bytes() == before
+
+
+def test_hand_template_registers_an_open_hand(anny):
+    """The anny-hand template: one connected piece of Anny's mesh; NICP fits an open hand in any facing."""
+    import importlib.util
+
+    import trimesh
+
+    from meshreg.api import register
+    from meshreg.template import load_template
+
+    tm = load_template("anny-hand")
+    assert len(tm.vertices) == 1602 and len(trimesh.Trimesh(tm.vertices, tm.faces, process=False).split(only_watertight=False)) == 1
+    spec = importlib.util.spec_from_file_location("hand_eval", Path(__file__).resolve().parents[1] / "benchmarks" / "hand_eval.py")
+    hand_eval = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(hand_eval)
+    scan, gt = hand_eval.hand_case(7000, 0.0, "full")
+    reg = register(scan, template=tm, method="nicp")
+    assert reg.vertices.shape == gt.shape
+    assert np.linalg.norm(reg.vertices - gt, axis=1).mean() * 1000 < 6.0  # measured 1.8 mm

@@ -27,7 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-o", "--out", required=True, help="output mesh (.ply, .obj, .off, .stl, .glb, .npy)")
     r.add_argument("--method", default=None, choices=["nicp", "lvd", "hybrid"],
                    help="nicp (classical), lvd (learned), hybrid (lvd then nicp; the default with the anny template)")
-    r.add_argument("--template", default="anny", help="'anny' (default) or a mesh file in the scan's units and frame")
+    r.add_argument("--template", default="anny", help="'anny' (default), 'anny-hand' (Anny's right hand) or a mesh file in the scan's units and frame")
     r.add_argument("--landmarks", help='JSON list of {"vertex": i, "point": [x, y, z]} in the scan\'s units and frame')
     r.add_argument("--report", help="JSON report: timings per stage, settings, pre-alignment")
     r.add_argument("--png", help="picture of the fit coloured by confidence")
