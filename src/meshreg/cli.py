@@ -37,6 +37,18 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--max-seconds", type=float, default=None, help="stop cleanly (exit 2, nothing written) after this wall time")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
+    bt = sub.add_parser("batch", help="register every scan of a folder, on Ray (resumable)")
+    bt.add_argument("in_dir")
+    bt.add_argument("out_dir", help="gets NAME.ply and NAME.json per scan, summary.csv and summary.json")
+    bt.add_argument("--method", default=None, choices=["nicp", "lvd", "hybrid"])
+    bt.add_argument("--template", default="anny", help="'anny' (default) or 'anny-hand'")
+    bt.add_argument("--workers", type=int, default=2, help="Ray workers (one CPU each); default 2")
+    bt.add_argument("--address", default=None, help="an existing Ray cluster (default: a local Ray runtime)")
+    bt.add_argument("--units", default="auto", choices=["auto", "m", "cm", "mm"])
+    bt.add_argument("--up", default="z", choices=["z", "y", "x", "-z", "-y", "-x"])
+    bt.add_argument("--max-seconds", type=float, default=None, help="per scan: a slower scan is recorded as failed")
+    bt.add_argument("-q", "--quiet", action="store_true")
+
     f = sub.add_parser("fit", help="fit Anny's pose and phenotype to a registration or a scan")
     f.add_argument("source", help="a registration (a mesh in Anny's topology) or a raw scan (registered first)")
     f.add_argument("-o", "--out", required=True, help="parameters as JSON (re-loadable by 'meshreg repose')")
@@ -99,7 +111,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return {"register": cmd_register, "synth": cmd_synth, "bench": cmd_bench, "demo": cmd_demo,
-                "train": cmd_train, "fit": cmd_fit, "repose": cmd_repose}[args.command](args)
+                "train": cmd_train, "fit": cmd_fit, "repose": cmd_repose, "batch": cmd_batch}[args.command](args)
     except MeshregError as exc:
         sys.stderr.write(f"meshreg: error: {exc}\n")
         return 2
@@ -171,6 +183,20 @@ def _write_mesh(path, vertices, faces, forbid):
         save_npy(path, vertices, forbid)
     else:
         save_scan(path, vertices, faces=faces, forbid=forbid)
+
+
+def cmd_batch(args) -> int:
+    from meshreg.batch import run_batch
+    from meshreg.errors import Deadline, MeshregError
+
+    if args.template not in ("anny", "anny-hand"):
+        raise MeshregError("--template must be 'anny' or 'anny-hand' in a batch")
+    Deadline(args.max_seconds)
+    s = run_batch(args.in_dir, args.out_dir, method=args.method, template=args.template, workers=args.workers,
+                  address=args.address, units=args.units, up=args.up, max_seconds=args.max_seconds, progress=not args.quiet)
+    print(f"{s['scans']} scans: {s['attempted_now']} attempted now, {s['skipped_done']} already done, "
+          f"{s['failed']} failed; {s['wall_seconds']:.1f} s; summary in {args.out_dir}/summary.csv")
+    return 0
 
 
 def cmd_fit(args) -> int:
