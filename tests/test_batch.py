@@ -31,7 +31,7 @@ def test_batch_registers_records_failures_and_resumes(anny, tmp_path):
     (scans / "notes.txt.bak").write_text("not a scan")
     before = {p.name: p.read_bytes() for p in scans.iterdir()}
     out = tmp_path / "out"
-    r = _cli("batch", str(scans), str(out), "--method", "nicp", "--workers", "2", "-q")
+    r = _cli("batch", str(scans), str(out), "--method", "nicp", "--workers", "2", "--html", "-q")
     assert r.returncode == 0, r.stderr
     assert {p.name: p.read_bytes() for p in scans.iterdir()} == before
     for name, gt in gts.items():
@@ -40,6 +40,7 @@ def test_batch_registers_records_failures_and_resumes(anny, tmp_path):
         v = np.asarray(trimesh.load(out / f"{name}.ply", process=False).vertices)
         assert np.linalg.norm(v - gt, axis=1).mean() * 1000 < 20.0
         assert json.loads((out / f"{name}.json").read_text())["method"] == "nicp"
+        assert (out / f"{name}.html").stat().st_size > 100_000
     rows = {r["scan"]: r for r in csv.DictReader(open(out / "summary.csv"))}
     assert set(rows) == {"body0.ply", "body1.ply", "broken.ply"}
     assert rows["broken.ply"]["status"] == "failed" and rows["broken.ply"]["error"]

@@ -3,7 +3,8 @@
 Each Ray worker is an actor that loads the template and the LVD model once and registers the
 scans it is given. Finished scans (their mesh and report exist) are skipped, so a stopped batch
 resumes where it stopped; a failing scan is recorded with its one-line error and the batch goes on.
-OUT_DIR gets ``NAME.ply`` and ``NAME.json`` per scan, plus ``summary.csv`` and ``summary.json``.
+OUT_DIR gets ``NAME.ply`` and ``NAME.json`` per scan (and ``NAME.html`` with ``html``), plus
+``summary.csv`` and ``summary.json``.
 """
 from __future__ import annotations
 
@@ -37,7 +38,7 @@ def outputs_for(scan: Path, out_dir: Path) -> tuple[Path, Path]:
 class Worker:
     """Registers scans one at a time; the template and model are loaded once, in the constructor."""
 
-    def __init__(self, method, template, units, up, max_seconds, threads: int = 1):
+    def __init__(self, method, template, units, up, max_seconds, threads: int = 1, html: bool = False):
         import torch
 
         torch.set_num_threads(threads)
@@ -50,6 +51,7 @@ class Worker:
 
             load_model()
         self.args = (method, units, up, max_seconds)
+        self.html = html
 
     def register(self, scan: str, out_mesh: str, out_report: str) -> dict:
         from meshreg.api import register
@@ -59,7 +61,8 @@ class Worker:
         t = time.perf_counter()
         try:
             reg = register(scan, template=self.template, method=method, units=units, up=up, max_seconds=max_seconds)
-            write_registration(reg, out_mesh, out_report, forbid=(scan,))
+            html = str(Path(out_mesh).with_suffix(".html")) if self.html else None
+            write_registration(reg, out_mesh, out_report, forbid=(scan,), html=html, scan=scan)
             return {"scan": Path(scan).name, "status": "ok", "seconds": round(time.perf_counter() - t, 3),
                     "mean_confidence": round(float(reg.confidence.mean()), 4), "method": reg.method, "error": ""}
         except MeshregError as exc:
@@ -72,7 +75,7 @@ class Worker:
 
 
 def run_batch(in_dir, out_dir, method=None, template="anny", workers: int = 2, address: str | None = None,
-              units="auto", up="z", max_seconds=None, progress: bool = True) -> dict:
+              units="auto", up="z", max_seconds=None, progress: bool = True, html: bool = False) -> dict:
     """Register every scan of ``in_dir`` into ``out_dir`` on Ray; returns the summary dict."""
     import ray
 
@@ -93,7 +96,7 @@ def run_batch(in_dir, out_dir, method=None, template="anny", workers: int = 2, a
                      logging_level="ERROR", log_to_driver=False)
         try:
             actor = ray.remote(num_cpus=1)(Worker)
-            pool = [actor.remote(method, template, units, up, max_seconds) for _ in range(min(workers, len(todo)))]
+            pool = [actor.remote(method, template, units, up, max_seconds, 1, html) for _ in range(min(workers, len(todo)))]
             pending, queue = {}, list(todo)
             bar = _bar(len(todo), progress)
             for w in pool:  # one scan per worker in flight; the next goes to whoever finishes

@@ -31,6 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--landmarks", help='JSON list of {"vertex": i, "point": [x, y, z]} in the scan\'s units and frame')
     r.add_argument("--report", help="JSON report: timings per stage, settings, pre-alignment")
     r.add_argument("--png", help="picture of the fit coloured by confidence")
+    r.add_argument("--html", help="offline 3D report: scan, fit coloured by confidence, correspondence lines")
     r.add_argument("--units", default="auto", choices=["auto", "m", "cm", "mm"])
     r.add_argument("--up", default="z", choices=["z", "y", "x", "-z", "-y", "-x"])
     r.add_argument("--seed", type=int, default=0)
@@ -47,6 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--units", default="auto", choices=["auto", "m", "cm", "mm"])
     bt.add_argument("--up", default="z", choices=["z", "y", "x", "-z", "-y", "-x"])
     bt.add_argument("--max-seconds", type=float, default=None, help="per scan: a slower scan is recorded as failed")
+    bt.add_argument("--html", action="store_true", help="also an offline 3D report NAME.html per scan")
     bt.add_argument("-q", "--quiet", action="store_true")
 
     f = sub.add_parser("fit", help="fit Anny's pose and phenotype to a registration or a scan")
@@ -150,7 +152,9 @@ def cmd_register(args) -> int:
     from meshreg.errors import Deadline, MeshregError
     from meshreg.scan import MESH_FORMATS
 
-    _check_outputs([args.scan, args.landmarks, args.template], [args.out, args.report, args.png])
+    _check_outputs([args.scan, args.landmarks, args.template], [args.out, args.report, args.png, args.html])
+    if args.html and Path(args.html).suffix.lower() not in (".html", ".htm"):
+        raise MeshregError(f"--html must end in .html; got '{args.html}'")
     ext = Path(args.out).suffix.lower()
     if ext not in MESH_FORMATS + (".npy",):
         raise MeshregError(f"--out must end in one of {', '.join(MESH_FORMATS + ('.npy',))}; got '{ext or '(none)'}'")
@@ -159,7 +163,7 @@ def cmd_register(args) -> int:
     reg = register(args.scan, template=args.template, method=args.method, landmarks=args.landmarks,
                    units=args.units, up=args.up, progress=not args.quiet, seed=args.seed,
                    max_seconds=args.max_seconds)
-    write_registration(reg, args.out, args.report, args.png, forbid=(args.scan,))
+    write_registration(reg, args.out, args.report, args.png, forbid=(args.scan,), html=args.html, scan=args.scan)
     wall = time.perf_counter() - t0
     if not args.quiet:
         print(f"registered {Path(args.scan).name} -> {args.out}: {len(reg.vertices)} vertices, "
@@ -193,7 +197,8 @@ def cmd_batch(args) -> int:
         raise MeshregError("--template must be 'anny' or 'anny-hand' in a batch")
     Deadline(args.max_seconds)
     s = run_batch(args.in_dir, args.out_dir, method=args.method, template=args.template, workers=args.workers,
-                  address=args.address, units=args.units, up=args.up, max_seconds=args.max_seconds, progress=not args.quiet)
+                  address=args.address, units=args.units, up=args.up, max_seconds=args.max_seconds, progress=not args.quiet,
+                  html=args.html)
     print(f"{s['scans']} scans: {s['attempted_now']} attempted now, {s['skipped_done']} already done, "
           f"{s['failed']} failed; {s['wall_seconds']:.1f} s; summary in {args.out_dir}/summary.csv")
     return 0
@@ -247,7 +252,9 @@ def cmd_repose(args) -> int:
     return 0
 
 
-def write_registration(reg, out, report=None, png=None, forbid=()):
+def write_registration(reg, out, report=None, png=None, forbid=(), html=None, scan=None, values=None, label=None, vmax=None):
+    """The registration's mesh (or .npy), and on request its JSON report, PNG and HTML report.
+    html needs ``scan`` (a path or a Scan); ``values`` (V,) default 1 - confidence."""
     from meshreg.io_utils import save_json, save_npy
     from meshreg.scan import save_scan
 
@@ -261,6 +268,17 @@ def write_registration(reg, out, report=None, png=None, forbid=()):
         from meshreg.render import render_views
 
         render_views(png, _z_up(reg), reg.faces, 1.0 - reg.confidence, label="1 - confidence", vmax=1.0, forbid=forbid)
+    if html:
+        from meshreg.prepare import up_rotation
+        from meshreg.report_html import write_html
+        from meshreg.scan import Scan, load_scan
+
+        sc = scan if isinstance(scan, Scan) else load_scan(scan)
+        up = up_rotation(reg.info.get("up", "z"))
+        vals = 1.0 - reg.confidence if values is None else values
+        write_html(html, sc.points @ up.T, _z_up(reg), reg.faces, vals, label or "1 - confidence",
+                   vmax=1.0 if values is None else vmax, correspondences=reg.correspondences,
+                   title=f"meshreg {reg.method}", forbid=forbid)
 
 
 def _z_up(reg):
@@ -371,14 +389,15 @@ def cmd_demo(args) -> int:
     reg_s = time.perf_counter() - t
     m = metrics.v2v(reg.vertices, case.gt, 1.0, body.vertex_parts(), body.PART_NAMES)
     err = metrics.per_vertex_error_mm(reg.vertices, case.gt)
-    write_registration(reg, out / "registered.ply", out / "report.json")
+    write_registration(reg, out / "registered.ply", out / "report.json", html=out / "report.html", scan=paths["scan"],
+                       values=err, label="error (mm)", vmax=30.0)
     report = json.loads((out / "report.json").read_text())
     report["accuracy"] = m
     save_json(out / "report.json", report)
     render_views(out / "registered.png", reg.vertices, reg.faces, err, vmax=30.0,
                  title=f"meshreg {reg.method}: V2V mean {m['v2v_mean_mm']:.1f} mm, {reg_s:.1f} s")
     print(f"V2V mean {m['v2v_mean_mm']:.1f} mm (median {m['v2v_median_mm']:.1f}, p90 {m['v2v_p90_mm']:.1f}); "
-          f"register {reg_s:.1f} s; wrote {out}/registered.ply, report.json, registered.png "
+          f"register {reg_s:.1f} s; wrote {out}/registered.ply, report.json, registered.png, report.html "
           f"({time.perf_counter() - t0:.0f} s in all)")
     return 0
 
