@@ -11,6 +11,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit 2
@@ -70,6 +72,17 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("-o", "--out", required=True, help="output mesh (.ply, .obj, .off, .stl, .glb, .npy)")
     rp.add_argument("--no-offsets", action="store_true", help="leave out the Anny+D offsets")
 
+    sd = sub.add_parser("sdf", help="neural signed distance fields (fit points -> mesh)")
+    sds = sd.add_subparsers(dest="sdf_command", required=True, parser_class=_Parser)
+    sf = sds.add_parser("fit", help="fit a field to points (with normals when the file has them) and extract its mesh")
+    sf.add_argument("points", help="a point cloud or mesh file")
+    sf.add_argument("-o", "--out", required=True, help="the extracted mesh, in the input's units and frame")
+    sf.add_argument("--encoding", default="siren", choices=["siren", "fourier"])
+    sf.add_argument("--resolution", type=int, default=128, help="marching-cubes grid size (8-512)")
+    sf.add_argument("--steps", type=int, default=800)
+    sf.add_argument("--seed", type=int, default=0)
+    sf.add_argument("-q", "--quiet", action="store_true")
+
     s = sub.add_parser("synth", help="make a synthetic scan with ground truth")
     s.add_argument("out_dir")
     s.add_argument("--family", default="body", choices=["body", "ellipsoid", "metaballs"])
@@ -113,7 +126,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return {"register": cmd_register, "synth": cmd_synth, "bench": cmd_bench, "demo": cmd_demo,
-                "train": cmd_train, "fit": cmd_fit, "repose": cmd_repose, "batch": cmd_batch}[args.command](args)
+                "train": cmd_train, "fit": cmd_fit, "repose": cmd_repose, "batch": cmd_batch, "sdf": cmd_sdf}[args.command](args)
     except MeshregError as exc:
         sys.stderr.write(f"meshreg: error: {exc}\n")
         return 2
@@ -187,6 +200,33 @@ def _write_mesh(path, vertices, faces, forbid):
         save_npy(path, vertices, forbid)
     else:
         save_scan(path, vertices, faces=faces, forbid=forbid)
+
+
+def cmd_sdf(args) -> int:
+    from meshreg import geometry, sdf
+    from meshreg.errors import MeshregError
+    from meshreg.scan import MESH_FORMATS, load_scan, save_scan
+
+    _check_outputs([args.points], [args.out])
+    if Path(args.out).suffix.lower() not in MESH_FORMATS:
+        raise MeshregError(f"-o must end in one of {', '.join(MESH_FORMATS)}; got '{Path(args.out).suffix or '(none)'}'")
+    if not 8 <= args.resolution <= 512:
+        raise MeshregError(f"--resolution must be in [8, 512]; got {args.resolution}")
+    if args.steps < 1:
+        raise MeshregError("--steps must be at least 1")
+    scan = load_scan(args.points)
+    pts, nrm = scan.points, scan.normals
+    if scan.is_mesh:  # a mesh: points and normals from its surface
+        pts, fid, _ = geometry.sample_surface(scan.points, scan.faces, 20_000, np.random.default_rng(args.seed))
+        nrm = geometry.face_normals(scan.points, scan.faces)[fid]
+    t = time.perf_counter()
+    field = sdf.fit_sdf(pts, nrm, sdf.SdfOptions(encoding=args.encoding, steps=args.steps, seed=args.seed), progress=not args.quiet)
+    v, f = sdf.extract_mesh(field, args.resolution)
+    save_scan(args.out, v, faces=f, forbid=(args.points,))
+    if not args.quiet:
+        print(f"fitted {args.encoding} ({'with' if nrm is not None else 'without'} normals) to {len(pts)} points in "
+              f"{time.perf_counter() - t:.1f} s -> {args.out}: {len(v)} vertices")
+    return 0
 
 
 def cmd_batch(args) -> int:
