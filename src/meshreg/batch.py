@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import time
 from pathlib import Path
 
@@ -42,7 +41,6 @@ class Worker:
         import torch
 
         torch.set_num_threads(threads)
-        os.environ.setdefault("OMP_NUM_THREADS", str(threads))
         from meshreg.template import load_template
 
         self.template = load_template(template) if template in ("anny", "anny-hand") else template

@@ -295,13 +295,9 @@ def cmd_repose(args) -> int:
 def write_registration(reg, out, report=None, png=None, forbid=(), html=None, scan=None, values=None, label=None, vmax=None):
     """The registration's mesh (or .npy), and on request its JSON report, PNG and HTML report.
     html needs ``scan`` (a path or a Scan); ``values`` (V,) default 1 - confidence."""
-    from meshreg.io_utils import save_json, save_npy
-    from meshreg.scan import save_scan
+    from meshreg.io_utils import save_json
 
-    if Path(out).suffix.lower() == ".npy":
-        save_npy(out, reg.vertices, forbid)
-    else:
-        save_scan(out, reg.vertices, faces=reg.faces, forbid=forbid)
+    _write_mesh(out, reg.vertices, reg.faces, forbid)
     if report:
         save_json(report, reg.report(), forbid)
     if png:

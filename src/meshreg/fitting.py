@@ -9,7 +9,7 @@ import time
 import numpy as np
 
 from meshreg.anny_params import AnnyParams
-from meshreg.errors import Deadline, MeshregError
+from meshreg.errors import Deadline
 from meshreg.scan import Scan, load_scan
 
 
@@ -67,8 +67,8 @@ def fit(source: Scan | str, offsets: bool = False, units: str = "auto", up: str 
     if offsets:
         deadline.check("the Anny+D offsets")
         t = time.perf_counter()
-        goal = target if scan_target is None else _surface_goal(params, scan_target.points)
-        params = anny_fit.fit_offsets(params, *goal if isinstance(goal, tuple) else (goal,), smooth=opts.offset_smooth)
+        goal, goal_w = (target, None) if scan_target is None else _surface_goal(params, scan_target.points)
+        params = anny_fit.fit_offsets(params, goal, goal_w, smooth=opts.offset_smooth)
         timings["offsets"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     fitted = params.vertices(canonical=True)
@@ -105,6 +105,4 @@ def _surface_goal(params: AnnyParams, points: np.ndarray, max_distance: float = 
 def repose(params: AnnyParams, pose: str | AnnyParams, with_offsets: bool = True) -> np.ndarray:
     """(V, 3) the fitted body in another pose (``rest``, ``apose``, ``tpose`` or another record's),
     in the input's units and frame."""
-    if not isinstance(pose, (str, AnnyParams)):
-        raise MeshregError("pose must be a pose name or parameters")
     return params.reposed(pose).vertices(with_offsets=with_offsets)
