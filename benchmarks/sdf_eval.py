@@ -1,64 +1,32 @@
-"""Neural SDFs (issue 5, first part): ellipsoid semi-axes and metaball Chamfer, per encoding.
+"""Neural SDFs and shape spaces (issue 5): the full ``meshreg sdf bench``.
 
-    .venv/bin/python benchmarks/sdf_eval.py [--json OUT]
+    .venv/bin/python benchmarks/sdf_eval.py [--quick] [--json OUT]
 
-Ellipsoid: the seed's (0.29, 0.12, 0.12), 2,000 surface points (with and without normals), 3 seeds;
-the semi-axes are read off the extracted mesh (principal half-extents). Metaballs: the seed's
-potential (goo 2, threshold 1), 5,000 points with normals, 2 seeds; Chamfer as % of the bounding-box
-diagonal. 800 Adam steps, marching cubes at 96^3.
+Single fits: the seed's ellipsoid (0.29, 0.12, 0.12) from 2,000 points (SIREN with and without
+normals, Fourier features), 3 seeds; metaballs (goo 2, threshold 1) from 5,000 points, 2 seeds;
+800 Adam steps, marching cubes at 96^3. Shape spaces of 50 shapes (ellipsoids, Anny bodies, Bezier
+curves), auto-decoder and PointNet, 1,500 steps, measured on 5 held-out shapes. See
+meshreg/sdf_bench.py.
 """
 from __future__ import annotations
 
 import argparse
 import json
-import time
 
-import numpy as np
-
-from meshreg import geometry, synth
-from meshreg.sdf import SdfOptions, chamfer, extract_mesh, fit_sdf, semi_axes
-
-AXES = np.array([0.29, 0.12, 0.12])
+from meshreg.sdf_bench import run
 
 
 def main():
     ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
     ap.add_argument("--json")
     args = ap.parse_args()
-    rows = []
-    v, f = synth.ellipsoid(tuple(AXES))
-    for enc in ("siren", "fourier"):
-        for normals in (True, False):
-            for seed in range(3):
-                rng = np.random.default_rng(seed)
-                pts, fid, _ = geometry.sample_surface(v, f, 2000, rng)
-                nrm = geometry.face_normals(v, f)[fid] if normals else None
-                t = time.perf_counter()
-                field = fit_sdf(pts, nrm, SdfOptions(encoding=enc, seed=seed))
-                mv, _ = extract_mesh(field, 96)
-                ax = semi_axes(mv)
-                err = float((np.abs(ax - AXES) / AXES).max() * 100)
-                rows.append({"shape": "ellipsoid", "encoding": enc, "normals": normals, "seed": seed, "semi_axes": ax.round(4).tolist(),
-                             "max_axis_error_pct": err, "seconds": time.perf_counter() - t})
-                print(rows[-1], flush=True)
-    for enc in ("siren", "fourier"):
-        for seed in range(2):
-            mv0, mf0 = synth.metaballs(seed)
-            rng = np.random.default_rng(seed)
-            pts, fid, _ = geometry.sample_surface(mv0, mf0, 5000, rng)
-            t = time.perf_counter()
-            field = fit_sdf(pts, geometry.face_normals(mv0, mf0)[fid], SdfOptions(encoding=enc, seed=seed))
-            mv, mf = extract_mesh(field, 96)
-            ref, _, _ = geometry.sample_surface(mv0, mf0, 20000, rng)
-            got, _, _ = geometry.sample_surface(mv, mf, 20000, rng)
-            pct = chamfer(ref, got) / float(np.linalg.norm(np.ptp(mv0, axis=0))) * 100
-            rows.append({"shape": "metaballs", "encoding": enc, "normals": True, "seed": seed, "chamfer_pct_diag": pct,
-                         "seconds": time.perf_counter() - t})
-            print(rows[-1], flush=True)
+    result = run(quick=args.quick, progress=True)
+    print(json.dumps({"targets": result["targets"], "spaces": result["spaces"]}, indent=1))
     if args.json:
         from meshreg.io_utils import save_json
 
-        save_json(args.json, {"rows": rows})
+        save_json(args.json, result)
 
 
 if __name__ == "__main__":

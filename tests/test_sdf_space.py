@@ -118,3 +118,43 @@ def test_merge_adds_completion_points_only_where_the_scan_has_none():
     pts, nrm, k = merge(front, -front, v, f, gap=0.03)
     assert k > 0 and np.allclose(pts[: len(front)], front)
     assert (pts[len(front):, 1] > -0.05).all()  # the additions fill the unseen half
+
+
+def _cli(*args):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1] / "src")}
+    return subprocess.run([sys.executable, "-m", "meshreg.cli", *args], capture_output=True, text=True, env=env)
+
+
+def test_cli_sdf_space_writes_a_space_its_card_and_figure(tmp_path):
+    import json
+
+    out = tmp_path / "blobs.safetensors"
+    r = _cli("sdf", "space", str(out), "--family", "blob2d", "--shapes", "6", "--steps", "60", "--held-out", "1",
+             "--figure", str(tmp_path / "interp.png"), "-q")
+    assert r.returncode == 0, r.stderr
+    card = json.loads((tmp_path / "blobs.card.json").read_text())
+    assert card["family"] == "blob2d" and card["measured"]["shapes"] == 6 and "optimisation" in card["measured"]["held_out_chamfer"]
+    assert load_space(out).codes.shape == (6, 32)
+    assert (tmp_path / "interp.png").read_bytes()[:4] == b"\x89PNG"
+    for args, msg in ((["--family", "teapots"], "unknown family"), (["--shapes", "1"], "--shapes"),
+                      (["--figure", str(tmp_path / "f.jpg")], "--figure")):
+        r = _cli("sdf", "space", str(tmp_path / "bad.safetensors"), *args)
+        assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1
+        assert not (tmp_path / "bad.safetensors").exists()
+    r = _cli("sdf", "space", str(tmp_path / "bad.pt"))
+    assert r.returncode == 2 and ".safetensors" in r.stderr
+
+
+@pytest.mark.slow
+def test_cli_sdf_bench_quick(tmp_path):
+    import json
+
+    r = _cli("sdf", "bench", "--quick", "--json", str(tmp_path / "b.json"))
+    assert r.returncode == 0, r.stderr
+    res = json.loads((tmp_path / "b.json").read_text())
+    assert all(res["targets"].values()), res["targets"]

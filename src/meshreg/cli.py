@@ -81,7 +81,22 @@ def build_parser() -> argparse.ArgumentParser:
     sf.add_argument("--resolution", type=int, default=128, help="marching-cubes grid size (8-512)")
     sf.add_argument("--steps", type=int, default=800)
     sf.add_argument("--seed", type=int, default=0)
+    sf.add_argument("--no-orient", action="store_true", help="without normals: the pure eikonal fit instead of estimating oriented normals first")
     sf.add_argument("-q", "--quiet", action="store_true")
+    sp = sds.add_parser("space", help="train a shape space (auto-decoder or PointNet) on a synthetic family; draw its latent interpolation")
+    sp.add_argument("out", help="the space, .safetensors (its model card, with the measured accuracy, is written beside it)")
+    sp.add_argument("--family", default="ellipsoid", help="ellipsoid, metaballs, bezier, blob2d, blob3d or anny")
+    sp.add_argument("--shapes", type=int, default=50)
+    sp.add_argument("--encoder", default="autodecoder", choices=["autodecoder", "pointnet"])
+    sp.add_argument("--steps", type=int, default=1500)
+    sp.add_argument("--held-out", type=int, default=5, help="shapes of another seed reconstructed for the card (0: none)")
+    sp.add_argument("--figure", help="latent interpolation PNG")
+    sp.add_argument("--max-seconds", type=float, help="stop training after this long")
+    sp.add_argument("--seed", type=int, default=0)
+    sp.add_argument("-q", "--quiet", action="store_true")
+    sb = sds.add_parser("bench", help="ellipsoid and metaball fits and shape spaces against their ground truth")
+    sb.add_argument("--quick", action="store_true", help="one seed of each fit and one small space (a few minutes)")
+    sb.add_argument("--json", help="write results here")
 
     s = sub.add_parser("synth", help="make a synthetic scan with ground truth")
     s.add_argument("out_dir")
@@ -203,6 +218,59 @@ def _write_mesh(path, vertices, faces, forbid):
 
 
 def cmd_sdf(args) -> int:
+    return {"fit": _sdf_fit, "space": _sdf_space, "bench": _sdf_bench}[args.sdf_command](args)
+
+
+def _sdf_space(args) -> int:
+    from meshreg.errors import MeshregError
+    from meshreg.sdf_bench import train_family_space
+    from meshreg.sdf_space import interpolation_figure, save_space
+    from meshreg.shape_families import FAMILIES
+    from meshreg.weights import card_path
+
+    if args.family not in FAMILIES:
+        raise MeshregError(f"unknown family '{args.family}'; choose one of {', '.join(FAMILIES)}")
+    if not Path(args.out).name.endswith(".safetensors"):
+        raise MeshregError("the space must be written as .safetensors")
+    if args.figure and Path(args.figure).suffix.lower() != ".png":
+        raise MeshregError("--figure must end in .png")
+    if not 2 <= args.shapes <= 2000 or args.steps < 1 or args.held_out < 0:
+        raise MeshregError("--shapes must be in [2, 2000], --steps at least 1 and --held-out at least 0")
+    _check_outputs([], [args.out, str(card_path(args.out))] + ([args.figure] if args.figure else []))
+    space, report = train_family_space(args.family, args.shapes, args.encoder, args.steps, args.seed, args.held_out,
+                                       progress=not args.quiet, max_seconds=args.max_seconds)
+    save_space(space, args.out, {"measured": report})
+    if args.figure:
+        interpolation_figure(space, args.figure)
+    if not args.quiet:
+        held = report.get("held_out_chamfer", {})
+        print(f"{args.family} space ({args.encoder}, {args.shapes} shapes) trained in {report['train_seconds']:.0f} s; "
+              f"Chamfer % of diagonal: training median {report['train_chamfer']['median_pct']:.2f}"
+              + "".join(f", held-out ({m}) median {v['median_pct']:.2f}" for m, v in held.items()) + f" -> {args.out}")
+    return 0
+
+
+def _sdf_bench(args) -> int:
+    from meshreg.sdf_bench import run
+
+    if args.json:
+        _check_outputs([], [args.json])
+    result = run(quick=args.quick, progress=True)
+    for r in result["fits"]:
+        metric = f"semi-axes error {r['max_axis_error_pct']:.2f}%" if r["shape"] == "ellipsoid" else f"Chamfer {r['chamfer_pct_diag']:.2f}% of diagonal"
+        print(f"{r['shape']:<10} {r['encoding']:<8} normals={str(r['normals']):<5} seed {r['seed']}: {metric} ({r['seconds']:.1f} s)")
+    for s in result["spaces"]:
+        held = ", ".join(f"held-out {m} {v['median_pct']:.2f}%" for m, v in s.get("held_out_chamfer", {}).items())
+        print(f"space {s['family']} ({s['encoder']}, {s['shapes']} shapes): {s['train_seconds']:.0f} s, training {s['train_chamfer']['median_pct']:.2f}%, {held}")
+    print("targets:", ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in result["targets"].items()))
+    if args.json:
+        from meshreg.io_utils import save_json
+
+        save_json(args.json, result)
+    return 0
+
+
+def _sdf_fit(args) -> int:
     from meshreg import geometry, sdf
     from meshreg.errors import MeshregError
     from meshreg.scan import MESH_FORMATS, load_scan, save_scan
@@ -220,11 +288,12 @@ def cmd_sdf(args) -> int:
         pts, fid, _ = geometry.sample_surface(scan.points, scan.faces, 20_000, np.random.default_rng(args.seed))
         nrm = geometry.face_normals(scan.points, scan.faces)[fid]
     t = time.perf_counter()
-    field = sdf.fit_sdf(pts, nrm, sdf.SdfOptions(encoding=args.encoding, steps=args.steps, seed=args.seed), progress=not args.quiet)
+    field = sdf.fit_sdf(pts, nrm, sdf.SdfOptions(encoding=args.encoding, steps=args.steps, seed=args.seed, orient=not args.no_orient), progress=not args.quiet)
     v, f = sdf.extract_mesh(field, args.resolution)
     save_scan(args.out, v, faces=f, forbid=(args.points,))
     if not args.quiet:
-        print(f"fitted {args.encoding} ({'with' if nrm is not None else 'without'} normals) to {len(pts)} points in "
+        how = "with normals" if nrm is not None else "without normals" if args.no_orient else "with estimated normals"
+        print(f"fitted {args.encoding} ({how}) to {len(pts)} points in "
               f"{time.perf_counter() - t:.1f} s -> {args.out}: {len(v)} vertices")
     return 0
 

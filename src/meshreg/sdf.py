@@ -73,7 +73,9 @@ class SdfOptions:
     normal, eikonal and off-surface terms; curvature: optional weight on the Laplacian of f near the
     surface (the seed's curvature term); sign_weight: with normals, free points near the data are
     pulled toward the first-order signed distance (x - p) . n of their nearest point p, which
-    removes the spurious interior zero sets plain SIREN fits leave."""
+    removes the spurious interior zero sets plain SIREN fits leave. orient: points without normals get
+    estimated, consistently oriented ones (Hoppe et al. 1992); False keeps the pure eikonal fit of
+    unoriented points, which leaves spurious zero sets (BENCHMARKS.md)."""
 
     encoding: str = "siren"
     steps: int = 800
@@ -84,6 +86,7 @@ class SdfOptions:
     off_surface_weight: float = 0.05
     curvature: float = 0.0
     sign_weight: float = 1.0  # free points within 0.15 of the data: pull f toward (x - p) . n (normals known)
+    orient: bool = True  # without normals: estimate and orient them (local PCA + MST, Hoppe 1992) first
     sigma: float = 2.0
     seed: int = 0
 
@@ -118,6 +121,10 @@ def fit_sdf(points: np.ndarray, normals: np.ndarray | None = None, opts: SdfOpti
         raise MeshregError("the points are all identical")
     torch.manual_seed(opts.seed)
     rng = np.random.default_rng(opts.seed)
+    if normals is None and opts.orient:
+        from meshreg.geometry import estimate_normals
+
+        normals = estimate_normals(pts)
     x_all = torch.as_tensor((pts - centre) / scale, dtype=torch.float32)
     n_all = None if normals is None else torch.as_tensor(np.asarray(normals, np.float64), dtype=torch.float32)
     kw = {"sigma": opts.sigma, "seed": opts.seed} if opts.encoding == "fourier" else {"seed": opts.seed}

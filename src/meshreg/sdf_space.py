@@ -271,3 +271,39 @@ def load_space(path) -> ShapeSpace:
     except (KeyError, TypeError, RuntimeError) as exc:
         raise MeshregError(f"{path}: the shape space does not match its card ({str(exc).splitlines()[0][:100]})") from None
     return ShapeSpace(decoder.eval(), tensors["codes"], float(card["scale"]), dim, opts, card.get("family", ""), encoder)
+
+
+def interpolation_figure(space: ShapeSpace, path, pairs=((0, 1), (2, 3), (4, 5)), steps: int = 5, resolution: int = 64) -> None:
+    """A PNG like the seed's averaged shapes: each row decodes (1 - t) z_i + t z_j for t in [0, 1],
+    the training shapes i and j at the ends (grey) and the blends between them (blue)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import PolyCollection
+
+    from meshreg.geometry import face_normals
+    from meshreg.render import save_figure
+
+    pairs = [(i, j) for i, j in pairs if max(i, j) < len(space.codes)] or [(0, len(space.codes) - 1)]
+    fig, axes = plt.subplots(len(pairs), steps, figsize=(1.9 * steps, 2.6 * len(pairs)), squeeze=False)
+    for row, (i, j) in enumerate(pairs):
+        for col, t in enumerate(np.linspace(0, 1, steps)):
+            ax = axes[row, col]
+            colour = (0.55, 0.55, 0.55) if col in (0, steps - 1) else (0.25, 0.45, 0.85)
+            v, f = decode_mesh(space, (1 - t) * space.codes[i] + t * space.codes[j], resolution)
+            if space.dim == 2:
+                ax.fill(v[:, 0], v[:, 1], color=colour)
+            else:  # front view (looking along +y), z up, painter's order
+                order = np.argsort(-(v[f].mean(1)[:, 1]))
+                shade = np.clip(np.abs(face_normals(v, f)[order, 1]) * 0.7 + 0.3, 0, 1)[:, None]
+                ax.add_collection(PolyCollection(v[f][order][:, :, [0, 2]], facecolors=np.c_[shade * colour, np.ones(len(f))],
+                                                 edgecolors="none", antialiased=False))
+                ax.set_xlim(-space.scale, space.scale)
+                ax.set_ylim(-space.scale, space.scale)
+            ax.set_aspect("equal")
+            ax.set_axis_off()
+            ax.set_title(f"z{i}" if col == 0 else f"z{j}" if col == steps - 1 else f"t={t:.2f}", fontsize=8)
+    fig.suptitle(f"{space.family} shape space ({space.options.encoder}): latent interpolation", fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=90)

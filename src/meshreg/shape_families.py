@@ -35,8 +35,10 @@ def bezier_curve(seed: int, segments: int = 5, samples: int = 64) -> np.ndarray:
     return np.concatenate(out)
 
 
-def polygon_sdf(query: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+def polygon_sdf(query: np.ndarray, polygon: np.ndarray, chunk: int = 1024) -> np.ndarray:
     """Exact signed distance of 2D points (P, 2) to a closed polyline (N, 2): negative inside."""
+    if len(query) > chunk:
+        return np.concatenate([polygon_sdf(q, polygon, chunk) for q in np.array_split(query, -(-len(query) // chunk))])
     a, b = polygon, np.roll(polygon, -1, axis=0)
     ab = b - a  # (N, 2)
     ap = query[:, None, :] - a[None]  # (P, N, 2)
@@ -181,8 +183,9 @@ def family_dataset(family: str, count: int, seed: int = 0, n_surface: int = 4096
             v = v - (v.min(0) + v.max(0)) / 2
             shapes.append((*surface_points(v, f, n_dense, rng), None))
         elif family == "bezier":
-            poly = bezier_curve(s, samples=n_dense // 5)
-            shapes.append((poly, polyline_normals(poly), lambda q, poly=poly: polygon_sdf(q, poly)))
+            poly = bezier_curve(s, samples=200)
+            dense = bezier_curve(s, samples=n_dense // 5)
+            shapes.append((dense, polyline_normals(dense), lambda q, poly=poly: polygon_sdf(q, poly)))
         else:
             p, n, _ = blob(s, 2 if family == "blob2d" else 3, n_dense)
             shapes.append((p, n, None))
