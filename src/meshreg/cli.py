@@ -98,6 +98,10 @@ def build_parser() -> argparse.ArgumentParser:
     sb.add_argument("--quick", action="store_true", help="one seed of each fit and one small space (a few minutes)")
     sb.add_argument("--json", help="write results here")
 
+    from meshreg import garment_cli
+
+    garment_cli.add_parser(sub, _Parser)
+
     s = sub.add_parser("synth", help="make a synthetic scan with ground truth")
     s.add_argument("out_dir")
     s.add_argument("--family", default="body", choices=["body", "ellipsoid", "metaballs"])
@@ -141,7 +145,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return {"register": cmd_register, "synth": cmd_synth, "bench": cmd_bench, "demo": cmd_demo,
-                "train": cmd_train, "fit": cmd_fit, "repose": cmd_repose, "batch": cmd_batch, "sdf": cmd_sdf}[args.command](args)
+                "train": cmd_train, "fit": cmd_fit, "repose": cmd_repose, "batch": cmd_batch, "sdf": cmd_sdf, "garment": cmd_garment}[args.command](args)
     except MeshregError as exc:
         sys.stderr.write(f"meshreg: error: {exc}\n")
         return 2
@@ -215,6 +219,12 @@ def _write_mesh(path, vertices, faces, forbid):
         save_npy(path, vertices, forbid)
     else:
         save_scan(path, vertices, faces=faces, forbid=forbid)
+
+
+def cmd_garment(args) -> int:
+    from meshreg import garment_cli
+
+    return garment_cli.run(args, _check_outputs)
 
 
 def cmd_sdf(args) -> int:

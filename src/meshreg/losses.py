@@ -11,15 +11,13 @@ from __future__ import annotations
 import torch
 
 
-def _nearest(x: torch.Tensor, y: torch.Tensor, chunk: int = 4096) -> tuple[torch.Tensor, torch.Tensor]:
-    """Squared distance (P,) and index (P,) of each x's nearest y (brute force, chunked)."""
-    d2, idx = [], []
-    for c in torch.split(x, chunk):
-        dist = torch.cdist(c, y).pow(2) if len(y) else torch.full((len(c), 1), float("inf"), dtype=x.dtype)
-        m = dist.min(dim=1)
-        d2.append(m.values)
-        idx.append(m.indices)
-    return torch.cat(d2), torch.cat(idx)
+def _nearest(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Squared distance (P,) and index (P,) of each x's nearest y (a k-d tree; not differentiable:
+    the losses gather y at the index, so their gradients flow through the positions)."""
+    from scipy.spatial import cKDTree
+
+    d, i = cKDTree(y.detach().cpu().numpy()).query(x.detach().cpu().numpy())
+    return torch.as_tensor(d, dtype=x.dtype) ** 2, torch.as_tensor(i, dtype=torch.int64)
 
 
 def chamfer(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
