@@ -61,7 +61,8 @@ def closest_surface_point(vertices, faces, points):
 
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     cp, _, tri = trimesh.proximity.closest_point(mesh, points)
-    bary = trimesh.triangles.points_to_barycentric(mesh.triangles[tri], cp)
+    with np.errstate(divide="ignore", invalid="ignore"):  # degenerate triangles: handled below
+        bary = trimesh.triangles.points_to_barycentric(mesh.triangles[tri], cp)
     bary = np.clip(np.nan_to_num(bary, nan=1 / 3), 0, 1)  # a degenerate triangle: its centre
     bary /= bary.sum(1, keepdims=True)
     return tri.astype(np.int64), bary, cp
