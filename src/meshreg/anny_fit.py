@@ -248,16 +248,11 @@ def procrustes_pose(params: AnnyParams, target: np.ndarray, weights: np.ndarray,
     return pose
 
 
-@functools.lru_cache(maxsize=1)
 def _bone_weights() -> np.ndarray:
-    """(V, J) dense skinning weights."""
-    from meshreg import body
+    """(V, J) dense skinning weights (cached)."""
+    from meshreg.skinning import body_weights
 
-    m = body.anny_model()
-    idx, w = m.vertex_bone_indices.numpy(), m.vertex_bone_weights.numpy()
-    out = np.zeros((len(idx), m.bone_count))
-    np.add.at(out, (np.repeat(np.arange(len(idx)), idx.shape[1]), idx.ravel()), w.ravel())
-    return out
+    return body_weights()
 
 
 def phenotype_gauss_newton(params: AnnyParams, target: np.ndarray, weights: np.ndarray, opts: FitOptions,

@@ -105,6 +105,19 @@ class FittedSdf:
             return np.concatenate([self.model(c).numpy()[:, 0] for c in torch.split(x, 65536)]) * self.scale
 
 
+def adam_step(optim, sched, loss, step: int, steps: int, every: int, history: list, t0: float, bar=None) -> None:
+    """One optimiser + scheduler step on ``loss``; every ``every`` steps (and the last) the loss and
+    the elapsed seconds go to ``history``; ``bar`` (tqdm) advances."""
+    optim.zero_grad()
+    loss.backward()
+    optim.step()
+    sched.step()
+    if step % every == 0 or step == steps - 1:
+        history.append({"step": step, "loss": float(loss.detach()), "seconds": round(time.perf_counter() - t0, 2)})
+    if bar:
+        bar.update(1)
+
+
 def _grad(f, x):
     return torch.autograd.grad(f, x, torch.ones_like(f), create_graph=True)[0]
 
@@ -164,14 +177,7 @@ def fit_sdf(points: np.ndarray, normals: np.ndarray | None = None, opts: SdfOpti
         if opts.curvature > 0:  # the Laplacian of f at the surface points (second derivatives)
             lap = sum(torch.autograd.grad(gs[:, k].sum(), xs, create_graph=True)[0][:, k] for k in range(3))
             loss = loss + opts.curvature * lap.abs().mean()
-        optim.zero_grad()
-        loss.backward()
-        optim.step()
-        sched.step()
-        if step % 100 == 0 or step == opts.steps - 1:
-            history.append({"step": step, "loss": float(loss.detach()), "seconds": round(time.perf_counter() - t0, 2)})
-        if bar:
-            bar.update(1)
+        adam_step(optim, sched, loss, step, opts.steps, 100, history, t0, bar)
     if bar:
         bar.close()
     return FittedSdf(model.eval(), centre, scale, history)

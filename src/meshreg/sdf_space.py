@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from meshreg.errors import MeshregError
+from meshreg.sdf import adam_step
 
 ENCODERS = ("autodecoder", "pointnet")
 
@@ -161,14 +162,8 @@ def train_space(surfaces: np.ndarray, normals: np.ndarray, samples: np.ndarray, 
         f = decoder(z[:, None].expand(-1, x.shape[1], -1).reshape(-1, opts.latent), x.reshape(-1, dim))
         loss = (f.clamp(-opts.clamp, opts.clamp) - d.reshape(-1).clamp(-opts.clamp, opts.clamp)).abs().mean()
         prior = (z ** 2).sum(-1).mean() / opts.code_sigma ** 2 * 1e-4
-        optim.zero_grad()
-        (loss + prior).backward()
-        optim.step()
-        sched.step()
-        if step % 50 == 0 or step == opts.steps - 1:
-            history.append({"step": step, "loss": float(loss.detach()), "seconds": round(time.perf_counter() - t0, 2)})
-        if bar:
-            bar.update(1)
+        adam_step(optim, sched, loss + prior, step, opts.steps, 50, history, t0, bar)
+        history[-1]["loss"] = float(loss.detach()) if history[-1]["step"] == step else history[-1]["loss"]  # the data term
         if opts.max_seconds and time.perf_counter() - t0 > opts.max_seconds:
             break
     if bar:

@@ -9,12 +9,15 @@ since skinning is linear in the weights.
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch
 
 
+@functools.lru_cache(maxsize=1)
 def body_weights() -> np.ndarray:
-    """(V, J) Anny's dense per-vertex bone weights (rows sum to 1)."""
+    """(V, J) Anny's dense per-vertex bone weights (rows sum to 1; cached, do not modify)."""
     from meshreg import body
 
     m = body.anny_model()
