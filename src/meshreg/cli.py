@@ -268,7 +268,8 @@ def _sdf_bench(args) -> int:
     result = run(quick=args.quick, progress=True)
     for r in result["fits"]:
         metric = f"semi-axes error {r['max_axis_error_pct']:.2f}%" if r["shape"] == "ellipsoid" else f"Chamfer {r['chamfer_pct_diag']:.2f}% of diagonal"
-        print(f"{r['shape']:<10} {r['encoding']:<8} normals={str(r['normals']):<5} seed {r['seed']}: {metric} ({r['seconds']:.1f} s)")
+        print(f"{r['shape']:<10} {r['encoding']:<8} normals={str(r['normals']):<9} seed {r['seed']}: {metric}, "
+              f"normal consistency {r['normal_consistency']:.3f} ({r['seconds']:.1f} s)")
     for s in result["spaces"]:
         held = ", ".join(f"held-out {m} {v['median_pct']:.2f}%" for m, v in s.get("held_out_chamfer", {}).items())
         print(f"space {s['family']} ({s['encoder']}, {s['shapes']} shapes): {s['train_seconds']:.0f} s, training {s['train_chamfer']['median_pct']:.2f}%, {held}")

@@ -26,9 +26,12 @@ def ellipsoid_fit(seed: int, normals: bool = True, encoding: str = "siren", orie
     pts, fid, _ = geometry.sample_surface(v, f, 2000, rng)
     t = time.perf_counter()
     field = fit_sdf(pts, geometry.face_normals(v, f)[fid] if normals else None, SdfOptions(encoding=encoding, seed=seed, orient=orient))
-    ax = semi_axes(extract_mesh(field, 96)[0])
+    mv, mf = extract_mesh(field, 96)
+    ax = semi_axes(mv)
+    ref, rfid, _ = geometry.sample_surface(v, f, 20000, rng)
+    nc = normal_consistency(ref, geometry.face_normals(v, f)[rfid], mv, mf)
     return {"shape": "ellipsoid", "encoding": encoding, "normals": normals if normals or not orient else "estimated", "seed": seed,
-            "semi_axes": ax.round(4).tolist(),
+            "semi_axes": ax.round(4).tolist(), "normal_consistency": nc,
             "max_axis_error_pct": float((np.abs(ax - AXES) / AXES).max() * 100), "seconds": time.perf_counter() - t}
 
 
@@ -41,9 +44,23 @@ def metaball_fit(seed: int, encoding: str = "siren") -> dict:
     t = time.perf_counter()
     field = fit_sdf(pts, geometry.face_normals(mv0, mf0)[fid], SdfOptions(encoding=encoding, seed=seed))
     mv, mf = extract_mesh(field, 96)
-    ref, _, _ = geometry.sample_surface(mv0, mf0, 20000, rng)
+    ref, rfid, _ = geometry.sample_surface(mv0, mf0, 20000, rng)
     return {"shape": "metaballs", "encoding": encoding, "normals": True, "seed": seed,
-            "chamfer_pct_diag": chamfer_pct(ref, mv, mf), "seconds": time.perf_counter() - t}
+            "chamfer_pct_diag": chamfer_pct(ref, mv, mf),
+            "normal_consistency": normal_consistency(ref, geometry.face_normals(mv0, mf0)[rfid], mv, mf),
+            "seconds": time.perf_counter() - t}
+
+
+def normal_consistency(reference: np.ndarray, reference_normals: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Mean |cos| between the normals of reference points (N, 3) and of their nearest points on a
+    mesh, both ways (1: the surfaces' orientations agree everywhere)."""
+    from scipy.spatial import cKDTree
+
+    got, fid, _ = geometry.sample_surface(vertices, faces, 20000, np.random.default_rng(0))
+    gn = geometry.face_normals(vertices, faces)[fid]
+    a = np.abs((reference_normals * gn[cKDTree(got).query(reference)[1]]).sum(1)).mean()
+    b = np.abs((gn * reference_normals[cKDTree(reference).query(got)[1]]).sum(1)).mean()
+    return float((a + b) / 2)
 
 
 def chamfer_pct(reference: np.ndarray, vertices: np.ndarray, faces: np.ndarray | None) -> float:
