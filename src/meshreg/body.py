@@ -89,13 +89,18 @@ def rest_vertices() -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=1)
+def dominant_bones() -> np.ndarray:
+    """(V,) index into bone_labels() of each vertex's largest skinning weight."""
+    m = anny_model()
+    idx, w = m.vertex_bone_indices.numpy(), m.vertex_bone_weights.numpy()
+    return idx[np.arange(len(idx)), np.argmax(w, axis=1)]
+
+
+@functools.lru_cache(maxsize=1)
 def vertex_parts() -> np.ndarray:
     """(V,) int index into PART_NAMES, from each vertex's dominant bone."""
-    m = anny_model()
-    labels = m.bone_labels
-    idx = m.vertex_bone_indices.numpy()
-    w = m.vertex_bone_weights.numpy()
-    dominant = idx[np.arange(len(idx)), np.argmax(w, axis=1)]
+    labels = anny_model().bone_labels
+    dominant = dominant_bones()
 
     def part_of(name: str) -> int:
         if name.startswith(("neck", "head", "eye")):
@@ -121,11 +126,8 @@ def hand_subset(side: str = "R") -> tuple[np.ndarray, np.ndarray]:
     Vertices whose dominant bone is the wrist, a metacarpal or a finger of that side, and the
     faces with all three corners among them (one connected piece, open at the wrist).
     """
-    m = anny_model()
-    labels = m.bone_labels
-    idx = m.vertex_bone_indices.numpy()
-    w = m.vertex_bone_weights.numpy()
-    dominant = idx[np.arange(len(idx)), np.argmax(w, axis=1)]
+    labels = anny_model().bone_labels
+    dominant = dominant_bones()
     hand_bones = [i for i, n in enumerate(labels) if n.endswith("." + side) and n.startswith(("wrist", "finger", "metacarpal"))]
     keep = np.isin(dominant, hand_bones)
     f = faces()

@@ -19,15 +19,10 @@ SEED0 = 9000
 
 def _new_pose(params, seed):
     from meshreg import body, poses
-
-    import roma
+    from meshreg.garments import with_pose
 
     rng = np.random.default_rng(seed)
-    pose = poses.angles_to_pose(poses.sample_pose_angles(rng, 0.35), body.bone_labels())
-    out = params.reposed("tpose")
-    out.pose = roma.rotmat_to_rotvec(pose[0, :, :3, :3]).numpy()
-    out.pose[0] = 0.0
-    return out
+    return with_pose(params, poses.angles_to_pose(poses.sample_pose_angles(rng, 0.35), body.bone_labels()))
 
 
 def evaluate(garment, methods, seed: int) -> dict:

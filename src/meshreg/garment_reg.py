@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from meshreg.errors import MeshregError
-from meshreg.garments import closest_surface_point, surface_point
+from meshreg.garments import closest_surface_point
 
 METHODS = ("closest", "nicp")
 
@@ -82,4 +82,4 @@ def inside_fraction(points: np.ndarray, body_vertices: np.ndarray, body_faces: n
 
 def correspondence_error_mm(reg: GarmentRegistration, garment) -> np.ndarray:
     """(G,) distance in mm from each registered body point to the garment's true body point."""
-    return np.linalg.norm(reg.points - surface_point(garment.body_vertices, garment.body_faces, garment.gt_face, garment.gt_bary), axis=1) * 1000
+    return np.linalg.norm(reg.points - garment.gt, axis=1) * 1000

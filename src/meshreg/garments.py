@@ -71,12 +71,10 @@ def closest_surface_point(vertices, faces, points):
 def region_mask(bone_prefixes) -> np.ndarray:
     """(V,) bool: Anny vertices whose weight on bones starting with any prefix is at least 0.5."""
     from meshreg import body
+    from meshreg.skinning import body_weights
 
-    m = body.anny_model()
-    labels = m.bone_labels
-    sel = np.array([lab.startswith(tuple(bone_prefixes)) for lab in labels])
-    idx, w = m.vertex_bone_indices.numpy(), m.vertex_bone_weights.numpy()
-    return (w * sel[idx]).sum(1) >= 0.5
+    sel = np.array([lab.startswith(tuple(bone_prefixes)) for lab in body.bone_labels()])
+    return body_weights()[:, sel].sum(1) >= 0.5
 
 
 def _random_body(rng, wideness):
@@ -89,12 +87,19 @@ def _random_body(rng, wideness):
     verts = body.pose_bodies(ph[None], pose_t)[0]
     params = AnnyParams.neutral()
     params.phenotype = ph
-    if pose_t is not None:
-        import roma
+    return verts, body.faces(), with_pose(params, pose_t) if pose_t is not None else params
 
-        params.pose = roma.rotmat_to_rotvec(pose_t[0, :, :3, :3]).numpy()
-        params.pose[0] = 0.0
-    return verts, body.faces(), params
+
+def with_pose(params, pose):
+    """A copy of AnnyParams with the bones' rotations of Anny pose matrices (1, J, 4, 4); the root stays."""
+    import copy
+
+    import roma
+
+    out = copy.deepcopy(params)
+    out.pose = roma.rotmat_to_rotvec(pose[0, :, :3, :3]).numpy()
+    out.pose[0] = 0.0
+    return out
 
 
 def _smooth_field(points, rng, amplitude, wavelength, terms=4):
@@ -139,13 +144,8 @@ def _offset_region(bv, bf, kind, rng) -> Garment:
     import trimesh
 
     parts = trimesh.Trimesh(bv, f, process=False).split(only_watertight=False)
-    used = np.unique(f)
-    remap = -np.ones(len(bv), np.int64)
-    remap[used] = np.arange(len(used))
-    rv, rf = bv[used], remap[f]
-    if len(parts) > 1:
-        big = max(parts, key=lambda m: len(m.faces))
-        rv, rf = np.asarray(big.vertices), np.asarray(big.faces, np.int64)
+    big = max(parts, key=lambda m: len(m.faces))
+    rv, rf = np.asarray(big.vertices), np.asarray(big.faces, np.int64)
     n = geometry.vertex_normals(rv, rf)
     base = rng.uniform(0.01, 0.035)
     off = base + _smooth_field(rv, rng, base * 0.5, rng.uniform(0.3, 0.6))  # loose and tight places
@@ -238,10 +238,7 @@ def _dress_span(bv) -> tuple[float, float]:
     spine03 bone's vertices, just under the armpits) and the knees (the top of the lower legs)."""
     from meshreg import body
 
-    m = body.anny_model()
-    labels = m.bone_labels
-    idx, w = m.vertex_bone_indices.numpy(), m.vertex_bone_weights.numpy()
-    dominant = idx[np.arange(len(idx)), np.argmax(w, axis=1)]
+    labels, dominant = body.bone_labels(), body.dominant_bones()
     chest = bv[dominant == labels.index("spine03"), 2].max()
     knee = min(bv[dominant == labels.index(f"lowerleg01.{s}"), 2].max() for s in "LR")
     return float(chest), float(knee)

@@ -22,8 +22,7 @@ def _nearest(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tens
 
 def chamfer(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Chamfer both ways: (mean squared distance of x (P, 3) to y (Q, 3), of y to x)."""
-    i = _nearest(x.detach(), y.detach())[1]
-    j = _nearest(y.detach(), x.detach())[1]
+    i, j = _nearest(x, y)[1], _nearest(y, x)[1]
     return ((x - y[i]) ** 2).sum(-1).mean(), ((y - x[j]) ** 2).sum(-1).mean()
 
 
@@ -85,14 +84,14 @@ def vertex_regulariser(vertices: torch.Tensor, rest: torch.Tensor) -> torch.Tens
 def body_distance(garment: torch.Tensor, body: torch.Tensor, target: float = 0.0) -> torch.Tensor:
     """Mean of (distance to the nearest body point - target)^2 over garment vertices (V, 3);
     body (Q, 3) points. target = 0 pulls onto the body; > 0 holds the garment at that offset."""
-    i = _nearest(garment.detach(), body.detach())[1]
+    i = _nearest(garment, body)[1]
     return (((garment - body[i]) ** 2).sum(-1).add(1e-20).sqrt() - target).pow(2).mean()
 
 
 def penetration_depth(points: torch.Tensor, body: torch.Tensor, body_normals: torch.Tensor, margin: float = 0.0) -> torch.Tensor:
     """(P,) how far each point (P, 3) is inside the body: max(0, margin - (x - b) . n_b) with b the
     nearest body vertex (Q, 3) and n_b its outward unit normal (Q, 3)."""
-    i = _nearest(points.detach(), body.detach())[1]
+    i = _nearest(points, body)[1]
     return torch.relu(margin - ((points - body[i]) * body_normals[i]).sum(-1))
 
 

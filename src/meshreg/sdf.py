@@ -105,15 +105,16 @@ class FittedSdf:
             return np.concatenate([self.model(c).numpy()[:, 0] for c in torch.split(x, 65536)]) * self.scale
 
 
-def adam_step(optim, sched, loss, step: int, steps: int, every: int, history: list, t0: float, bar=None) -> None:
-    """One optimiser + scheduler step on ``loss``; every ``every`` steps (and the last) the loss and
-    the elapsed seconds go to ``history``; ``bar`` (tqdm) advances."""
+def adam_step(optim, sched, loss, step: int, steps: int, every: int, history: list, t0: float, bar=None, record=None) -> None:
+    """One optimiser + scheduler step on ``loss``; every ``every`` steps (and the last) ``record``
+    (default: the loss) and the elapsed seconds go to ``history``; ``bar`` (tqdm) advances."""
     optim.zero_grad()
     loss.backward()
     optim.step()
     sched.step()
     if step % every == 0 or step == steps - 1:
-        history.append({"step": step, "loss": float(loss.detach()), "seconds": round(time.perf_counter() - t0, 2)})
+        history.append({"step": step, "loss": float((loss if record is None else record).detach()),
+                        "seconds": round(time.perf_counter() - t0, 2)})
     if bar:
         bar.update(1)
 

@@ -162,8 +162,7 @@ def train_space(surfaces: np.ndarray, normals: np.ndarray, samples: np.ndarray, 
         f = decoder(z[:, None].expand(-1, x.shape[1], -1).reshape(-1, opts.latent), x.reshape(-1, dim))
         loss = (f.clamp(-opts.clamp, opts.clamp) - d.reshape(-1).clamp(-opts.clamp, opts.clamp)).abs().mean()
         prior = (z ** 2).sum(-1).mean() / opts.code_sigma ** 2 * 1e-4
-        adam_step(optim, sched, loss + prior, step, opts.steps, 50, history, t0, bar)
-        history[-1]["loss"] = float(loss.detach()) if history[-1]["step"] == step else history[-1]["loss"]  # the data term
+        adam_step(optim, sched, loss + prior, step, opts.steps, 50, history, t0, bar, record=loss)  # history: the data term
         if opts.max_seconds and time.perf_counter() - t0 > opts.max_seconds:
             break
     if bar:

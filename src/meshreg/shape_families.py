@@ -166,13 +166,12 @@ def family_dataset(family: str, count: int, seed: int = 0, n_surface: int = 4096
     rng = np.random.default_rng(seed)
     shapes = []  # (dense points (N, D), dense normals (N, D), exact sdf function or None)
     if family == "anny":
-        faces = None
         from meshreg import body
 
         faces = body.faces()
         for v in anny_bodies(count, seed):
             shapes.append((*surface_points(v, faces, n_dense, rng), None))
-    for i in range(count if family != "anny" else 0):
+    for i in range(0 if family == "anny" else count):
         s = seed * 100_003 + i
         if family == "ellipsoid":
             axes = np.random.default_rng(s).uniform(0.08, 0.35, 3)
