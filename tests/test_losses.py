@@ -160,3 +160,8 @@ def test_graph_convolution_shapes_normalisation_and_gradients(dtype):
     assert out.shape == (2, 25, 3) and GraphConv(3, 7).to(dtype)(x[0], adj).shape == (25, 7)
     out.pow(2).sum().backward()
     assert torch.isfinite(x.grad).all() and all(torch.isfinite(p.grad).all() for p in net.parameters())
+    deep = GCN(3, 3, 16, 8, residual=True).to(dtype)
+    out = deep(x, adj)
+    assert out.shape == (2, 25, 3)
+    out.pow(2).sum().backward()
+    assert all(torch.isfinite(p.grad).all() for p in deep.parameters())

@@ -128,8 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--plot", help="only plot LVD's convergence (error per iteration, per body part) to this PNG")
 
     t = sub.add_parser("train", help="train a learned method on synthetic Anny data")
-    t.add_argument("model", choices=["lvd"])
-    t.add_argument("--config", help="JSON of training settings (see meshreg.methods.lvd.train.TrainConfig)")
+    t.add_argument("model", choices=["lvd", "garment-gcn"])
+    t.add_argument("--config", help="JSON of training settings (meshreg.methods.lvd.train.TrainConfig, or "
+                                    "meshreg.garment_gcn.GcnTrainConfig for garment-gcn)")
     t.add_argument("--resume", action="store_true", help="continue from the checkpoint in the config's out folder")
     t.add_argument("--export", help="after training, write the model as safetensors + model card here")
 
@@ -476,6 +477,8 @@ def cmd_bench(args) -> int:
 
 
 def cmd_train(args) -> int:
+    if args.model == "garment-gcn":
+        return _train_garment_gcn(args)
     from meshreg.methods.lvd.train import TrainConfig, export_weights, train
 
     cfg = TrainConfig.from_file(args.config) if args.config else TrainConfig()
@@ -485,6 +488,27 @@ def cmd_train(args) -> int:
     if args.export:
         card = export_weights(Path(cfg.out) / "checkpoint.safetensors", args.export, {"name": "lvd_anny"})
         print(f"wrote {args.export} (sha256 {card['sha256'][:12]}...)")
+    return 0
+
+
+def _train_garment_gcn(args) -> int:
+    from meshreg.errors import MeshregError
+    from meshreg.garment_gcn import GcnTrainConfig, plot_log, save_model, train
+    from meshreg.io_utils import save_json
+
+    if args.resume:
+        raise MeshregError("--resume is for lvd; the garment GCN trains in minutes from scratch")
+    cfg = GcnTrainConfig.from_file(args.config) if args.config else GcnTrainConfig()
+    out = Path(cfg.out)
+    _check_outputs([args.config], [str(out / "garment_gcn.safetensors"), args.export])
+    model, log = train(cfg)
+    save_json(out / "log.json", log)
+    plot_log(log, out / "losses.png")
+    card = save_model(model, out / "garment_gcn.safetensors", log)
+    if args.export:
+        card = save_model(model, args.export, log)
+        print(f"wrote {args.export} (sha256 {card['sha256'][:12]}...)")
+    print(json.dumps({"seconds": round(log["seconds"], 1), "validation_mm": card["validation_mm"], "out": str(out)}))
     return 0
 
 

@@ -24,7 +24,7 @@ def add_parser(sub, parser_class) -> None:
     r.add_argument("garment", help="garment mesh")
     r.add_argument("body", help="body mesh in Anny's topology (e.g. a meshreg register result), same frame and units")
     r.add_argument("-o", "--out", required=True, help="the registration, .npz (read by 'meshreg garment repose')")
-    r.add_argument("--method", default="closest", help="closest or nicp")
+    r.add_argument("--method", default="gcn", help="gcn (the default: the shipped graph network), closest or nicp")
     r.add_argument("--units", default="auto", choices=["auto", "m", "cm", "mm"])
     r.add_argument("--registered", help="also write the garment moved onto its body points (a mesh)")
     p = gs.add_parser("repose", help="re-pose a registered garment with its body")
@@ -140,9 +140,9 @@ def _bench(args, check_outputs) -> int:
     if args.json:
         check_outputs([], [args.json])
     result = run(quick=args.quick, progress=True)
-    print(f"{'type':<10} {'closest mm':>11} {'nicp mm':>9} {'penetration':>12}")
+    print(f"{'type':<10} {'gcn mm':>8} {'closest mm':>11} {'nicp mm':>9} {'penetration':>12}")
     for kind, r in result["types"].items():
-        print(f"{kind:<10} {r['closest_point_mm']:>11.1f} {r['nicp_mm']:>9.1f} {r['penetration']:>12.4f}")
+        print(f"{kind:<10} {r['gcn_mm']:>8.1f} {r['closest_point_mm']:>11.1f} {r['nicp_mm']:>9.1f} {r['penetration']:>12.4f}")
     if args.json:
         from meshreg.io_utils import save_json
 

@@ -5,10 +5,11 @@ coordinates). Methods:
 
 * ``closest``: the nearest body surface point (the classical transfer);
 * ``nicp``: our optimal-step NICP with the garment as the template and the body as the target
-  (the garment is deformed onto the body, then each deformed vertex takes its nearest body point).
+  (the garment is deformed onto the body, then each deformed vertex takes its nearest body point);
+* ``gcn``: the shipped graph-convolutional stretch + register models (meshreg.garment_gcn),
+  trained without ground truth; each predicted point takes its nearest body point.
 
-The GCN method of the issue is not built yet (see BENCHMARKS.md). From the registration the
-garment gets Anny's skinning weights and re-poses with the body.
+From the registration the garment gets Anny's skinning weights and re-poses with the body.
 """
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ import numpy as np
 from meshreg.errors import MeshregError
 from meshreg.garments import closest_surface_point
 
-METHODS = ("closest", "nicp")
+METHODS = ("closest", "nicp", "gcn")
 
 
 @dataclasses.dataclass
@@ -37,7 +38,7 @@ class GarmentRegistration:
 
 
 def register_garment(garment_vertices: np.ndarray, garment_faces: np.ndarray, body_vertices: np.ndarray,
-                     body_faces: np.ndarray, method: str = "closest") -> GarmentRegistration:
+                     body_faces: np.ndarray, method: str = "gcn") -> GarmentRegistration:
     """Register a garment (G, 3), (H, 3) to an Anny-topology body (V, 3), (F, 3), both in metres."""
     from meshreg.skinning import transfer_weights
 
@@ -46,6 +47,10 @@ def register_garment(garment_vertices: np.ndarray, garment_faces: np.ndarray, bo
     t = time.perf_counter()
     if method == "closest":
         src = garment_vertices
+    elif method == "gcn":
+        from meshreg.garment_gcn import Sample, load_model, predict
+
+        src = predict(load_model(), Sample(garment_vertices, garment_faces, body_vertices, body_faces), snap=False)
     else:
         from meshreg import prepare
         from meshreg.align import Similarity

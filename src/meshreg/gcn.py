@@ -40,15 +40,18 @@ class GraphConv(torch.nn.Module):
 
 class GCN(torch.nn.Module):
     """The thesis' model as the baseline: ``layers`` graph convolutions (ReLU between) then a fully
-    connected layer per vertex. (B, V, c_in) -> (B, V, c_out)."""
+    connected layer per vertex. (B, V, c_in) -> (B, V, c_out). ``residual``: each layer after the
+    first adds its input (x + relu(conv(x))), so deep stacks widen the receptive field and train."""
 
-    def __init__(self, c_in: int = 3, c_out: int = 3, hidden: int = 64, layers: int = 5):
+    def __init__(self, c_in: int = 3, c_out: int = 3, hidden: int = 64, layers: int = 5, residual: bool = False):
         super().__init__()
         dims = [c_in] + [hidden] * layers
         self.convs = torch.nn.ModuleList(GraphConv(a, b) for a, b in zip(dims[:-1], dims[1:]))
         self.fc = torch.nn.Linear(hidden, c_out)
+        self.residual = residual
 
     def forward(self, x, adj):
-        for conv in self.convs:
-            x = torch.relu(conv(x, adj))
+        for k, conv in enumerate(self.convs):
+            y = torch.relu(conv(x, adj))
+            x = x + y if self.residual and k > 0 else y
         return self.fc(x)
