@@ -25,7 +25,7 @@ def test_register_losses_are_zero_where_expected_and_finite_on_a_collapsed_garme
     assert float(terms["tangent"]) == 0 and float(terms["smooth"]) == 0 and float(terms["collision"]) == 0  # outside the body
     assert abs(float(terms["tension"]) - 1) < 1e-5  # in mean squared edge lengths
     inside = (0.5 * s).requires_grad_(True)  # shrunk into the body sphere: collides
-    assert float(GG.register_loss(inside, s, sample, cfg)[1]["collision"]) > 0
+    assert GG.register_loss(inside, s, sample, cfg)[1]["collision"].item() > 0
     w = torch.zeros_like(s, requires_grad=True)  # every vertex on one point
     total, _ = GG.register_loss(w, s, sample, cfg)
     total.backward()

@@ -104,4 +104,5 @@ def test_cli_garment_bench_quick(tmp_path):
     r = _cli("garment", "bench", "--quick", "--json", str(tmp_path / "b.json"))
     assert r.returncode == 0, r.stderr
     res = json.loads((tmp_path / "b.json").read_text())
-    assert set(res["types"]) == set(G.TYPES) and all("closest_point_mm" in v for v in res["types"].values())
+    assert set(res["types"]) == set(G.TYPES)
+    assert all({"gcn_mm", "closest_point_mm", "nicp_mm", "penetration"} <= set(v) for v in res["types"].values())

@@ -232,7 +232,7 @@ def train(cfg: GcnTrainConfig, progress: bool = True) -> tuple[GarmentGCN, dict]
             opt.zero_grad()
             loss.backward()
             opt.step()
-            log["stretch"].append([step, float(loss), {k: float(v) for k, v in terms.items()}])
+            log["stretch"].append([step, loss.item(), {k: v.item() for k, v in terms.items()}])
         model.stretch.requires_grad_(False)
     with torch.no_grad():
         stretched = [model.stretched(smp) for smp in data]
@@ -262,7 +262,7 @@ def train(cfg: GcnTrainConfig, progress: bool = True) -> tuple[GarmentGCN, dict]
         loss.backward()
         opt.step()
         sched.step()
-        log["register"].append([step, float(loss), {k: float(v) for k, v in terms.items()}])
+        log["register"].append([step, loss.item(), {k: v.item() for k, v in terms.items()}])
         if val and (step + 1) % max(1, cfg.steps // 5) == 0:
             log["val"].append([step + 1, validation_error_mm(model, val)])
             bar.set_postfix({k: round(v, 1) for k, v in log["val"][-1][1].items()})

@@ -16,7 +16,7 @@ def normalised_adjacency(edges: torch.Tensor, n_vertices: int, dtype=torch.float
     j = torch.cat([edges[:, 1], edges[:, 0], loops])
     deg = torch.zeros(n_vertices, dtype=dtype).index_add(0, i, torch.ones(len(i), dtype=dtype))
     w = deg[i].rsqrt() * deg[j].rsqrt()
-    return torch.sparse_coo_tensor(torch.stack([i, j]), w, (n_vertices, n_vertices)).coalesce()
+    return torch.sparse_coo_tensor(torch.stack([i, j]), w, (n_vertices, n_vertices), check_invariants=False).coalesce()
 
 
 def propagate(adj: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
