@@ -102,6 +102,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     garment_cli.add_parser(sub, _Parser)
 
+    im = sub.add_parser("image", help="the Anny-topology body from one foreground mask (single-image LVD)")
+    im.add_argument("input", help="a mask PNG (white person on black), an RGBA cut-out, or a photo with --mask")
+    im.add_argument("-o", "--out", required=True, help="output mesh (.ply, .obj, ...; metres, z up, nominal 1.7 m height)")
+    im.add_argument("--mask", help="the person's mask for a photo (same size)")
+    im.add_argument("--overlay", help="overlay PNG of the projected mesh on the input (default: OUT's name + _overlay.png)")
+    im.add_argument("--report", help="JSON report: mask IoU of the projected mesh, confidence, iterations, seconds")
+
     s = sub.add_parser("synth", help="make a synthetic scan with ground truth")
     s.add_argument("out_dir")
     s.add_argument("--family", default="body", choices=["body", "ellipsoid", "metaballs"])
@@ -128,7 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--plot", help="only plot LVD's convergence (error per iteration, per body part) to this PNG")
 
     t = sub.add_parser("train", help="train a learned method on synthetic Anny data")
-    t.add_argument("model", choices=["lvd", "garment-gcn"])
+    t.add_argument("model", choices=["lvd", "lvd-image", "garment-gcn"])
     t.add_argument("--config", help="JSON of training settings (meshreg.methods.lvd.train.TrainConfig, or "
                                     "meshreg.garment_gcn.GcnTrainConfig for garment-gcn)")
     t.add_argument("--resume", action="store_true", help="continue from the checkpoint in the config's out folder")
@@ -146,7 +153,8 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return {"register": cmd_register, "synth": cmd_synth, "bench": cmd_bench, "demo": cmd_demo,
-                "train": cmd_train, "fit": cmd_fit, "repose": cmd_repose, "batch": cmd_batch, "sdf": cmd_sdf, "garment": cmd_garment}[args.command](args)
+                "train": cmd_train, "fit": cmd_fit, "repose": cmd_repose, "batch": cmd_batch, "sdf": cmd_sdf, "garment": cmd_garment,
+                "image": cmd_image}[args.command](args)
     except MeshregError as exc:
         sys.stderr.write(f"meshreg: error: {exc}\n")
         return 2
@@ -482,11 +490,16 @@ def cmd_train(args) -> int:
     from meshreg.methods.lvd.train import TrainConfig, export_weights, train
 
     cfg = TrainConfig.from_file(args.config) if args.config else TrainConfig()
+    if args.model == "lvd-image":
+        cfg.kind = "image"
+        if not args.config:
+            cfg.out = "runs/lvd_image"
     meta = train(cfg, resume=args.resume)
     print(json.dumps({"steps": meta["step"], "seconds": round(meta["seconds"], 1),
                       "final_loss": meta["losses"][-1][1] if meta["losses"] else None, "out": cfg.out}))
     if args.export:
-        card = export_weights(Path(cfg.out) / "checkpoint.safetensors", args.export, {"name": "lvd_anny"})
+        card = export_weights(Path(cfg.out) / "checkpoint.safetensors", args.export,
+                              {"name": "lvd_image" if cfg.kind == "image" else "lvd_anny"})
         print(f"wrote {args.export} (sha256 {card['sha256'][:12]}...)")
     return 0
 
@@ -509,6 +522,37 @@ def _train_garment_gcn(args) -> int:
         card = save_model(model, args.export, log)
         print(f"wrote {args.export} (sha256 {card['sha256'][:12]}...)")
     print(json.dumps({"seconds": round(log["seconds"], 1), "validation_mm": card["validation_mm"], "out": str(out)}))
+    return 0
+
+
+def cmd_image(args) -> int:
+    from meshreg import body, image_infer
+    from meshreg.io_utils import save_json
+
+    overlay = args.overlay or str(Path(args.out).with_name(Path(args.out).stem + "_overlay.png"))
+    _check_outputs([args.input, args.mask], [args.out, overlay, args.report])
+    _mesh_out(args.out)
+    if Path(overlay).suffix.lower() != ".png":
+        from meshreg.errors import MeshregError
+
+        raise MeshregError(f"--overlay must be a .png file; got '{overlay}'")
+    image, mask = image_infer.read_mask(args.input, args.mask)
+    t = time.perf_counter()
+    model = image_infer.load_model()
+    t_load = time.perf_counter() - t
+    t = time.perf_counter()
+    out = image_infer.predict_mask(model, mask)
+    seconds = time.perf_counter() - t
+    iou, projected = image_infer.mask_iou(out["pixels"], out["normalised"][:, 2], body.faces(), mask)
+    forbid = tuple(p for p in (args.input, args.mask) if p)
+    _write_mesh(args.out, out["vertices"], body.faces(), forbid)
+    image_infer.write_overlay(overlay, image, projected, mask, forbid)
+    if args.report:
+        save_json(args.report, {"input": str(args.input), "mask_iou": round(iou, 4), "seconds": round(seconds, 3),
+                                "model_load_seconds": round(t_load, 3), "iterations": out["iterations"],
+                                "mean_confidence": round(float(out["confidence"].mean()), 4),
+                                "units": f"metres at a nominal height of {image_infer.NOMINAL_M} m (one image cannot tell the scale)"})
+    print(f"{Path(args.input).name} -> {args.out}, {overlay}: mask IoU {iou:.3f}, {out['iterations']} iterations, {seconds:.2f} s")
     return 0
 
 

@@ -32,7 +32,8 @@ class TrainConfig:
     refresh_every: int = 4  # steps between swapping one batch of bodies
     ckpt_every: int = 250
     threads: int = 0  # torch threads; 0: torch's default
-    model: dict = dataclasses.field(default_factory=dict)  # LvdConfig overrides
+    model: dict = dataclasses.field(default_factory=dict)  # LvdConfig (or ImageLvdConfig) overrides
+    kind: str = "scan"  # "scan": LVD on point clouds; "image": single-image LVD on masks (issue 9)
 
     @classmethod
     def from_file(cls, path) -> "TrainConfig":
@@ -92,8 +93,14 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    mcfg = LvdConfig(**cfg.model)
-    model = LVD(body.rest_vertices(), mcfg)
+    if cfg.kind == "image":
+        from meshreg.methods.lvd.image import ImageLVD, ImageLvdConfig, make_image_batch
+
+        mcfg, batch_fn = ImageLvdConfig(**cfg.model), make_image_batch
+        model = ImageLVD(body.rest_vertices(), mcfg)
+    else:
+        mcfg, batch_fn = LvdConfig(**cfg.model), make_batch
+        model = LVD(body.rest_vertices(), mcfg)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
     ckpt = out / "checkpoint.safetensors"
@@ -114,7 +121,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.steps, initial=meta["step"], desc="train lvd", unit="step")
+        bar = tqdm(total=cfg.steps, initial=meta["step"], desc="train lvd" + ("-image" if cfg.kind == "image" else ""), unit="step")
     t_start = time.perf_counter() - meta["seconds"]
     t_session = time.perf_counter()
     window = []
@@ -130,7 +137,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
         step = meta["step"]
         for g in opt.param_groups:
             g["lr"] = _lr(cfg, step)
-        grid, q, vid, target = make_batch(pool, mcfg, rng, cfg.batch, cfg.n_query)
+        grid, q, vid, target = batch_fn(pool, mcfg, rng, cfg.batch, cfg.n_query)
         pred = model.step(model.encoder(grid), q, vid)
         loss = (pred - target).abs().sum(-1).mean()
         opt.zero_grad(set_to_none=True)
@@ -179,9 +186,18 @@ def export_weights(checkpoint: str | Path, out: str | Path, card: dict) -> dict:
     checkpoint = Path(checkpoint)
     tensors = {k[6:]: v for k, v in load_file(str(checkpoint)).items() if k.startswith("model.")}
     meta = json.loads(checkpoint.with_suffix(".json").read_text())
-    model = LVD(body.rest_vertices(), LvdConfig(**meta["model_config"]))
-    model.load_state_dict(tensors)
-    card = {**card, "check": {"what": "reference_prediction(model, 16)", "values": reference_prediction(model.eval()).round(6).tolist()}}
+    if meta["train_config"].get("kind") == "image":
+        from meshreg.methods.lvd.image import ImageLVD, ImageLvdConfig
+        from meshreg.methods.lvd.image import reference_prediction as image_reference
+
+        model = ImageLVD(body.rest_vertices(), ImageLvdConfig(**meta["model_config"]))
+        model.load_state_dict(tensors)
+        check = {"what": "methods.lvd.image.reference_prediction(model, 16)", "values": image_reference(model.eval()).round(6).tolist()}
+    else:
+        model = LVD(body.rest_vertices(), LvdConfig(**meta["model_config"]))
+        model.load_state_dict(tensors)
+        check = {"what": "reference_prediction(model, 16)", "values": reference_prediction(model.eval()).round(6).tolist()}
+    card = {**card, "check": check}
     card = {"model_config": meta["model_config"], "train_config": meta["train_config"], "steps": meta["step"],
             "train_seconds": round(meta["seconds"], 1), "final_loss": meta["losses"][-1][1] if meta["losses"] else None, **card}
     return save_weights(out, tensors, card)

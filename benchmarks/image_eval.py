@@ -1,0 +1,73 @@
+"""Single-image LVD on held-out synthetic renders (issue 9): mask IoU of the projected fit, V2V after a
+scale and translation alignment, inference time, and how they change with mask noise.
+
+    .venv/bin/python benchmarks/image_eval.py --json benchmarks/results/image.json
+
+Cases: seeds 8000+ (training draws its bodies from seed 0's stream), random phenotype, pose wideness
+uniform in [0, 1], facing the camera within the model's yaw range (75 degrees), 128 x 128 masks framed as in training with 8% jitter; each mask also with
+segmentation-like errors of strength 0.5 and 1.0 (meshreg.image_render.augment_mask).
+"""
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+
+
+def align_scale_translation(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """x (V, 3) moved by the scale a and translation t minimising ||a x + t - y||^2."""
+    xc, yc = x - x.mean(0), y - y.mean(0)
+    a = float((xc * yc).sum() / (xc ** 2).sum())
+    return a * xc + y.mean(0)
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--cases", type=int, default=20)
+    p.add_argument("--json")
+    p.add_argument("--weights", default=None)
+    args = p.parse_args()
+    from meshreg import body, image_infer, poses
+    from meshreg.image_render import augment_mask, framing_camera, render
+
+    torch.set_num_threads(int(__import__("os").environ.get("THREADS", "2")))
+    model = image_infer.load_model(args.weights)
+    res = model.cfg.res
+    faces = body.faces()
+    rows = []
+    for k in range(args.cases):
+        rng = np.random.default_rng(8000 + k)
+        ph = rng.uniform(0, 1, (1, 6))
+        pose = poses.angles_to_pose(poses.sample_pose_angles(rng, float(rng.uniform(0, 1))), body.bone_labels())
+        v = body.pose_bodies(ph, pose)[0].astype(np.float64)
+        yaw = rng.uniform(-model.cfg.yaw_range, model.cfg.yaw_range)
+        cam = framing_camera(v, (res, res), yaw=yaw, fill=model.cfg.fill, rng=rng, jitter=0.08)
+        clean = render(v, faces, cam, rng).mask
+        gt = cam.to_camera(v)  # metres, camera axes
+        for strength in (0.0, 0.5, 1.0):
+            mask = augment_mask(clean, np.random.default_rng(100 + k), strength)
+            t = time.perf_counter()
+            out = image_infer.predict_mask(model, mask)
+            sec = time.perf_counter() - t
+            iou, proj = image_infer.mask_iou(out["pixels"], out["normalised"][:, 2], faces, clean)
+            fit = align_scale_translation(out["normalised"], gt)
+            v2v = float(np.linalg.norm(fit - gt, axis=1).mean() * 1000)
+            rows.append({"seed": 8000 + k, "noise": strength, "iou_clean": iou,
+                         "iou_input": float((proj & mask).sum() / max(1, (proj | mask).sum())), "v2v_mm": v2v, "seconds": sec,
+                         "iterations": out["iterations"]})
+            print(8000 + k, strength, f"IoU {iou:.3f} V2V {v2v:.1f} mm {sec:.2f} s", flush=True)
+    summary = {}
+    for s in (0.0, 0.5, 1.0):
+        r = [x for x in rows if x["noise"] == s]
+        summary[str(s)] = {m: {"median": float(np.median([x[m] for x in r])), "mean": float(np.mean([x[m] for x in r]))}
+                           for m in ("iou_clean", "iou_input", "v2v_mm", "seconds")}
+    print(json.dumps(summary, indent=1))
+    if args.json:
+        from meshreg.io_utils import save_json
+
+        save_json(args.json, {"cases": rows, "summary": summary, "resolution": res})
+
+
+if __name__ == "__main__":
+    main()
