@@ -57,3 +57,20 @@ def _json_default(o):
     if isinstance(o, Path):
         return str(o)
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def load_config(cls, path):
+    """A dataclass ``cls`` from a JSON file of its fields; MeshregError (one line) on an unreadable
+    file or an unknown field."""
+    import dataclasses
+
+    try:
+        raw = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise MeshregError(f"{path}: unreadable training config ({exc})") from None
+    if not isinstance(raw, dict):
+        raise MeshregError(f"{path}: a training config is a JSON object of settings")
+    unknown = set(raw) - {f.name for f in dataclasses.fields(cls)}
+    if unknown:
+        raise MeshregError(f"{path}: unknown training settings {', '.join(sorted(unknown))}")
+    return cls(**raw)

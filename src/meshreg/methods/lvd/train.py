@@ -37,16 +37,9 @@ class TrainConfig:
 
     @classmethod
     def from_file(cls, path) -> "TrainConfig":
-        from meshreg.errors import MeshregError
+        from meshreg.io_utils import load_config
 
-        try:
-            raw = json.loads(Path(path).read_text())
-        except (OSError, ValueError) as exc:
-            raise MeshregError(f"{path}: unreadable training config ({exc})") from None
-        unknown = set(raw) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise MeshregError(f"{path}: unknown training settings {', '.join(sorted(unknown))}")
-        return cls(**raw)
+        return load_config(cls, path)
 
 
 def _lr(cfg: TrainConfig, step: int) -> float:
