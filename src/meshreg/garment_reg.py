@@ -6,8 +6,8 @@ coordinates). Methods:
 * ``closest``: the nearest body surface point (the classical transfer);
 * ``nicp``: our optimal-step NICP with the garment as the template and the body as the target
   (the garment is deformed onto the body, then each deformed vertex takes its nearest body point);
-* ``gcn``: the shipped graph-convolutional stretch + register models (meshreg.garment_gcn),
-  trained without ground truth; each predicted point takes its nearest body point.
+* ``gcn`` (the default): the shipped graph network (meshreg.garment_gcn), trained without ground
+  truth, shrink-wraps the garment onto the body; each wrapped vertex takes its nearest body point.
 
 From the registration the garment gets Anny's skinning weights and re-poses with the body.
 """
