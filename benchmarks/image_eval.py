@@ -30,6 +30,7 @@ def main():
     args = p.parse_args()
     from meshreg import body, image_infer, poses
     from meshreg.image_render import augment_mask, framing_camera, render
+    from meshreg.metrics import per_vertex_error_mm
 
     torch.set_num_threads(int(__import__("os").environ.get("THREADS", "2")))
     model = image_infer.load_model(args.weights)
@@ -52,7 +53,7 @@ def main():
             sec = time.perf_counter() - t
             iou, proj = image_infer.mask_iou(out["pixels"], out["normalised"][:, 2], faces, clean)
             fit = align_scale_translation(out["normalised"], gt)
-            v2v = float(np.linalg.norm(fit - gt, axis=1).mean() * 1000)
+            v2v = float(per_vertex_error_mm(fit, gt).mean())
             rows.append({"seed": 8000 + k, "noise": strength, "iou_clean": iou,
                          "iou_input": float((proj & mask).sum() / max(1, (proj | mask).sum())), "v2v_mm": v2v, "seconds": sec,
                          "iterations": out["iterations"]})

@@ -85,8 +85,8 @@ class Sample:
         self.body = trimesh.Trimesh(body_vertices, body_faces, process=False)
         self.body_points = torch.as_tensor(body_vertices, dtype=torch.float32)
         self.body_normals = torch.as_tensor(geometry.vertex_normals(body_vertices, body_faces), dtype=torch.float32)
-        cp, _ = self.closest(self.x)
-        outward = ((self.x - cp) * losses.vertex_normals(self.x, self.faces)).sum(1).mean()
+        self.closest_x = self.closest(self.x)  # kept: the register features of an unstretched garment
+        outward = ((self.x - self.closest_x[0]) * losses.vertex_normals(self.x, self.faces)).sum(1).mean()
         self.sign = 1.0 if float(outward) >= 0 else -1.0  # garments come with either winding
         self.features = None  # register-model input, set once the stretch is fixed
 
@@ -112,7 +112,7 @@ def _stretch_features(sample: Sample) -> torch.Tensor:
 def _register_features(s: torch.Tensor, sample: Sample) -> torch.Tensor:
     """(G, 11): closest-point displacement d (SCALE units), its length, its component along the
     garment normal, the body normal there, the garment's outward vertex normal."""
-    cp, bn = sample.closest(s)
+    cp, bn = sample.closest_x if s is sample.x else sample.closest(s)
     d, n = cp - s, sample.normals(s)
     return torch.cat([d / SCALE, d.norm(dim=1, keepdim=True) / SCALE, (d * n).sum(1, keepdim=True) / SCALE, bn, n], 1).detach()
 
