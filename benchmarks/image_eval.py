@@ -5,7 +5,9 @@ scale and translation alignment, inference time, and how they change with mask n
 
 Cases: seeds 8000+ (training draws its bodies from seed 0's stream), random phenotype, pose wideness
 uniform in [0, 1], facing the camera within the model's yaw range (75 degrees), 128 x 128 masks framed as in training with 8% jitter; each mask also with
-segmentation-like errors of strength 0.5 and 1.0 (meshreg.image_render.augment_mask).
+segmentation-like errors of strength 0.5 and 1.0 (meshreg.image_render.augment_mask). Each input is
+measured as LVD predicts it and after the silhouette snap (meshreg.image_fit); a shading model also
+gets the render's shaded image with the mask ("shaded").
 """
 import argparse
 import json
@@ -44,25 +46,34 @@ def main():
         v = body.pose_bodies(ph, pose)[0].astype(np.float64)
         yaw = rng.uniform(-model.cfg.yaw_range, model.cfg.yaw_range)
         cam = framing_camera(v, (res, res), yaw=yaw, fill=model.cfg.fill, rng=rng, jitter=0.08)
-        clean = render(v, faces, cam, rng).mask
+        shot = render(v, faces, cam, rng)
+        clean = shot.mask
         gt = cam.to_camera(v)  # metres, camera axes
+        inputs = ["mask", "shaded"] if model.cfg.shading else ["mask"]
         for strength in (0.0, 0.5, 1.0):
             mask = augment_mask(clean, np.random.default_rng(100 + k), strength)
-            t = time.perf_counter()
-            out = image_infer.predict_mask(model, mask)
-            sec = time.perf_counter() - t
-            iou, proj = image_infer.mask_iou(out["pixels"], out["normalised"][:, 2], faces, clean)
-            fit = align_scale_translation(out["normalised"], gt)
-            v2v = float(per_vertex_error_mm(fit, gt).mean())
-            rows.append({"seed": 8000 + k, "noise": strength, "iou_clean": iou,
-                         "iou_input": float((proj & mask).sum() / max(1, (proj | mask).sum())), "v2v_mm": v2v, "seconds": sec,
-                         "iterations": out["iterations"]})
-            print(8000 + k, strength, f"IoU {iou:.3f} V2V {v2v:.1f} mm {sec:.2f} s", flush=True)
+            for given in inputs:
+                t = time.perf_counter()
+                out = image_infer.predict_mask(model, mask, shot.image if given == "shaded" else None, snap=True)
+                sec = time.perf_counter() - t
+                row = {"seed": 8000 + k, "noise": strength, "input": given, "seconds": sec, **{f"{stage}_seconds": x for stage, x in out["seconds"].items()},
+                       "iterations": out["iterations"]}
+                for name, x in (("lvd", out["lvd_normalised"]), ("snap", out["normalised"])):
+                    pix = image_infer.normalised_to_pixels(x, out["framing"], res)
+                    iou, proj = image_infer.mask_iou(pix, x[:, 2], faces, clean)
+                    row[f"{name}_iou"] = iou
+                    row[f"{name}_iou_input"] = float((proj & mask).sum() / max(1, (proj | mask).sum()))
+                    row[f"{name}_v2v_mm"] = float(per_vertex_error_mm(align_scale_translation(x, gt), gt).mean())
+                rows.append(row)
+                print(8000 + k, strength, given, f"LVD IoU {row['lvd_iou']:.3f} V2V {row['lvd_v2v_mm']:.1f} mm | snapped IoU "
+                      f"{row['snap_iou']:.3f} V2V {row['snap_v2v_mm']:.1f} mm | {sec:.2f} s", flush=True)
     summary = {}
-    for s in (0.0, 0.5, 1.0):
-        r = [x for x in rows if x["noise"] == s]
-        summary[str(s)] = {m: {"median": float(np.median([x[m] for x in r])), "mean": float(np.mean([x[m] for x in r]))}
-                           for m in ("iou_clean", "iou_input", "v2v_mm", "seconds")}
+    metrics = [m for m in rows[0] if m.endswith(("_iou", "_iou_input", "_v2v_mm", "seconds"))]
+    for given in sorted({x["input"] for x in rows}):
+        for s in (0.0, 0.5, 1.0):
+            r = [x for x in rows if x["noise"] == s and x["input"] == given]
+            summary[f"{given} {s}"] = {m: {"median": float(np.median([x[m] for x in r])), "mean": float(np.mean([x[m] for x in r]))}
+                                       for m in metrics}
     print(json.dumps(summary, indent=1))
     if args.json:
         from meshreg.io_utils import save_json

@@ -108,6 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
     im.add_argument("--mask", help="the person's mask for a photo (same size)")
     im.add_argument("--overlay", help="overlay PNG of the projected mesh on the input (default: OUT's name + _overlay.png)")
     im.add_argument("--report", help="JSON report: mask IoU of the projected mesh, confidence, iterations, seconds")
+    im.add_argument("--no-snap", action="store_true", help="keep LVD's vertices as predicted (no silhouette snap)")
 
     s = sub.add_parser("synth", help="make a synthetic scan with ground truth")
     s.add_argument("out_dir")
@@ -541,14 +542,19 @@ def cmd_image(args) -> int:
     model = image_infer.load_model()
     t_load = time.perf_counter() - t
     t = time.perf_counter()
-    out = image_infer.predict_mask(model, mask)
+    out = image_infer.predict_mask(model, mask, image, snap=not args.no_snap)
     seconds = time.perf_counter() - t
-    iou, projected = image_infer.mask_iou(out["pixels"], out["normalised"][:, 2], body.faces(), mask)
+    faces = body.faces()
+    iou, projected = image_infer.mask_iou(out["pixels"], out["normalised"][:, 2], faces, mask)
     forbid = tuple(p for p in (args.input, args.mask) if p)
-    _write_mesh(args.out, out["vertices"], body.faces(), forbid)
+    _write_mesh(args.out, out["vertices"], faces, forbid)
     image_infer.write_overlay(overlay, image, projected, mask, forbid)
     if args.report:
-        save_json(args.report, {"input": str(args.input), "mask_iou": round(iou, 4), "seconds": round(seconds, 3),
+        lvd_pix = image_infer.normalised_to_pixels(out["lvd_normalised"], out["framing"], model.cfg.res)
+        iou_lvd, _ = image_infer.mask_iou(lvd_pix, out["lvd_normalised"][:, 2], faces, mask)
+        save_json(args.report, {"input": str(args.input), "mask_iou": round(iou, 4), "mask_iou_lvd": round(iou_lvd, 4),
+                                "snapped": not args.no_snap, "shading_used": out["shading"],
+                                "seconds": round(seconds, 3), "stage_seconds": {k: round(v, 3) for k, v in out["seconds"].items()},
                                 "model_load_seconds": round(t_load, 3), "iterations": out["iterations"],
                                 "mean_confidence": round(float(out["confidence"].mean()), 4),
                                 "units": f"metres at a nominal height of {image_infer.NOMINAL_M} m (one image cannot tell the scale)"})

@@ -69,9 +69,10 @@ def read_mask(path, mask_path=None) -> tuple[np.ndarray, np.ndarray]:
     return rgb, mask
 
 
-def frame_mask(mask: np.ndarray, res: int, fill: float) -> tuple[np.ndarray, np.ndarray]:
+def frame_mask(mask: np.ndarray, res: int, fill: float, image: np.ndarray | None = None):
     """(res, res) float32 mask framed as in training, and the 2x3 affine from its pixel (col, row)
-    to the input's pixel coordinates."""
+    to the input's pixel coordinates; with ``image`` (H, W, 3) also that image framed the same way,
+    (res, res, 3)."""
     from scipy import ndimage
 
     ys, xs = np.nonzero(mask)
@@ -80,24 +81,59 @@ def frame_mask(mask: np.ndarray, res: int, fill: float) -> tuple[np.ndarray, np.
     k = half / (fill * res / 2)  # input pixels per framed pixel
     a = np.array([[k, 0.0, cx - k * res / 2], [0.0, k, cy - k * res / 2]])  # (col, row, 1) -> input
     rows, cols = np.mgrid[:res, :res] + 0.5
-    src_r, src_c = k * rows + a[1, 2] - 0.5, k * cols + a[0, 2] - 0.5
-    out = ndimage.map_coordinates(mask.astype(np.float32), [src_r, src_c], order=1, cval=0.0) > 0.5
-    return out.astype(np.float32), a
+    src = [k * rows + a[1, 2] - 0.5, k * cols + a[0, 2] - 0.5]
+    out = ndimage.map_coordinates(mask.astype(np.float32), src, order=1, cval=0.0) > 0.5
+    if image is None:
+        return out.astype(np.float32), a
+    framed = np.stack([ndimage.map_coordinates(image[..., c].astype(np.float32), src, order=1, mode="nearest")
+                       for c in range(image.shape[-1])], -1)
+    return out.astype(np.float32), a, framed
 
 
-def predict_mask(model, mask: np.ndarray) -> dict:
-    """The body from a (H, W) bool mask: vertices (V, 3) metres (nominal height), normalised
-    vertices (V, 3), confidence (V,), input-pixel projections (V, 2), iterations."""
+def predict_mask(model, mask: np.ndarray, image: np.ndarray | None = None, snap: bool = True, snap_res: int = 256,
+                 snap_options=None) -> dict:
+    """The body from a (H, W) bool mask (and the photo (H, W, 3) it cuts out, whose shading a
+    shading model reads): vertices (V, 3) metres (nominal height), normalised vertices (V, 3),
+    LVD's own normalised vertices before the silhouette snap (V, 3), confidence (V,), input-pixel
+    projections (V, 2), iterations, seconds per stage, the snap's rounds, and the framing affine (2, 3).
+
+    snap: move the vertices in the image plane onto the mask (:mod:`meshreg.image_fit`), on the
+    mask framed at ``snap_res``."""
+    import time
+
+    from meshreg import body
+    from meshreg.image_fit import snap_to_silhouette
+    from meshreg.methods.lvd.image import network_input
+
     cfg = model.cfg
-    framed, a = frame_mask(mask, cfg.res, cfg.fill)
-    x, last, hist = model.descend(torch.from_numpy(framed)[None, None])
+    t = time.perf_counter()
+    if cfg.shading and image is not None:
+        framed, a, framed_image = frame_mask(mask, cfg.res, cfg.fill, image)
+    else:
+        (framed, a), framed_image = frame_mask(mask, cfg.res, cfg.fill), None
+    inputs = network_input(framed > 0.5, framed_image, cfg)
+    x, last, hist = model.descend(torch.from_numpy(inputs)[None])
     x = x.double().numpy()
-    col, row = (x[:, 0] + 1) / 2 * cfg.res, (1 - x[:, 1]) / 2 * cfg.res
-    pix = np.stack([a[0, 0] * col + a[0, 2], a[1, 1] * row + a[1, 2]], 1)
+    seconds = {"lvd": time.perf_counter() - t}
+    lvd_x, rounds = x, []
+    if snap:
+        t = time.perf_counter()
+        fine, _ = frame_mask(mask, snap_res, cfg.fill)
+        x, rounds = snap_to_silhouette(x, body.faces(), fine > 0.5, snap_options)
+        seconds["snap"] = time.perf_counter() - t
+    pix = normalised_to_pixels(x, a, cfg.res)
     scale = NOMINAL_M / (2 * cfg.fill)  # metres per normalised unit for a 1.7 m silhouette
     verts = np.stack([x[:, 0], x[:, 2], x[:, 1]], 1) * scale  # camera (u, v, d) -> canonical (x, y=d, z=v)
     conf = np.exp(-(last.double().numpy() / 0.01) ** 2)
-    return {"vertices": verts, "normalised": x, "confidence": conf, "pixels": pix, "iterations": len(hist)}
+    return {"vertices": verts, "normalised": x, "lvd_normalised": lvd_x, "confidence": conf, "pixels": pix,
+            "iterations": len(hist), "seconds": seconds, "snap": rounds, "framing": a,
+            "shading": bool(inputs.shape[0] > 1 and np.abs(inputs[1]).max() > 0)}
+
+
+def normalised_to_pixels(x: np.ndarray, framing: np.ndarray, res: int) -> np.ndarray:
+    """(V, 2) input-pixel (col, row) of normalised vertices x (V, 3) under a :func:`frame_mask` affine."""
+    col, row = (x[:, 0] + 1) / 2 * res, (1 - x[:, 1]) / 2 * res
+    return np.stack([framing[0, 0] * col + framing[0, 2], framing[1, 1] * row + framing[1, 2]], 1)
 
 
 def mask_iou(pixels: np.ndarray, depth: np.ndarray, faces: np.ndarray, mask: np.ndarray) -> tuple[float, np.ndarray]:

@@ -35,6 +35,8 @@ class ImageLvdConfig:
     tol: float = 0.002
     fill: float = 0.85  # framing of the training renders (half-height of the body in v units)
     yaw_range: float = 75.0  # degrees either side of facing the camera (a mask cannot tell front from back)
+    shading: bool = False  # a second input channel: the image's shading inside the mask (depth cues)
+    shading_dropout: float = 0.25  # training samples given no shading, so a bare mask still works
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -68,17 +70,18 @@ class Hourglass(nn.Module):
 
 
 class ImageEncoder(nn.Module):
-    """mask (B, 1, R, R) -> [mask, stem (R/2), hourglass 1 (R/2), ...] feature maps."""
+    """input (B, C, R, R) (mask, and shading when ``cfg.shading``) -> [mask, stem (R/2), hourglass 1
+    (R/2), ...] feature maps."""
 
     def __init__(self, cfg: ImageLvdConfig):
         super().__init__()
         c = cfg.channels
-        self.stem = nn.Sequential(nn.Conv2d(1, c, 7, stride=2, padding=3), Residual(c))
+        self.stem = nn.Sequential(nn.Conv2d(2 if cfg.shading else 1, c, 7, stride=2, padding=3), Residual(c))
         self.stacks = nn.ModuleList(nn.Sequential(Hourglass(c, cfg.depth), Residual(c)) for _ in range(cfg.stacks))
         self.out_features = 1 + c * (1 + cfg.stacks)
 
-    def forward(self, mask: torch.Tensor) -> list[torch.Tensor]:
-        maps, x = [mask], self.stem(mask)
+    def forward(self, inputs: torch.Tensor) -> list[torch.Tensor]:
+        maps, x = [inputs[:, :1]], self.stem(inputs)
         maps.append(x)
         for stack in self.stacks:
             x = x + stack(x)
@@ -110,10 +113,12 @@ class ImageLVD(nn.Module):
         return self.head(sample_pixel_features(maps, q), q, self.rest_enc[vid])
 
     @torch.no_grad()
-    def descend(self, mask: torch.Tensor, iters: int | None = None, tol: float | None = None):
-        """All vertices from the image centre for one mask (1, 1, R, R): positions (V, 3), last
-        step norms (V,), mean step per iteration."""
-        maps = self.encoder(mask)
+    def descend(self, inputs: torch.Tensor, iters: int | None = None, tol: float | None = None):
+        """All vertices from the image centre for one input (1, C, R, R) (:func:`network_input`):
+        positions (V, 3), last step norms (V,), mean step per iteration."""
+        if inputs.shape[1] < self.encoder.stem[0].in_channels:  # a bare mask into a shading model
+            inputs = torch.cat([inputs, torch.zeros_like(inputs)], 1)
+        maps = self.encoder(inputs)
         x = torch.zeros(1, len(self.rest_enc), 3)
         vid = torch.arange(len(self.rest_enc))[None]
         history, s = [], torch.zeros_like(x)
@@ -126,6 +131,31 @@ class ImageLVD(nn.Module):
         return x[0], s[0].norm(dim=-1), history
 
 
+def shading_channel(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(R, R) float32 the image's luminance inside the mask, normalised to zero mean and unit
+    spread there (so skin tone and light strength do not matter), clipped to +-3, 0 outside; all 0
+    where the image has no shading (a bare mask)."""
+    lum = image @ np.array([0.299, 0.587, 0.114]) if image.ndim == 3 else np.asarray(image, np.float64)
+    m = mask.astype(bool)
+    out = np.zeros(mask.shape, np.float32)
+    if m.sum() < 10:
+        return out
+    g = lum[m]
+    sd = g.std()
+    if sd < 0.01:
+        return out
+    out[m] = np.clip((g - g.mean()) / sd, -3, 3)
+    return out
+
+
+def network_input(mask: np.ndarray, image: np.ndarray | None, cfg: ImageLvdConfig) -> np.ndarray:
+    """(C, R, R) float32 network input from a framed mask (R, R) and the framed image (R, R, 3) or None."""
+    chans = [mask.astype(np.float32)]
+    if cfg.shading:
+        chans.append(np.zeros_like(chans[0]) if image is None else shading_channel(image, mask))
+    return np.stack(chans)
+
+
 def normalised_truth(verts: np.ndarray, camera) -> np.ndarray:
     """(V, 3) posed vertices (metres, canonical) -> the normalised frame of ``camera``."""
     pix, depth = camera.project(verts)
@@ -135,7 +165,8 @@ def normalised_truth(verts: np.ndarray, camera) -> np.ndarray:
 
 
 def make_image_sample(verts: np.ndarray, faces: np.ndarray, cfg: ImageLvdConfig, rng: np.random.Generator, n_query: int = 2048):
-    """One sample: mask (1, R, R) (augmented in half the samples), query points (Q, 3), vertex ids
+    """One sample: input (C, R, R) (the mask augmented in half the samples; with ``cfg.shading``,
+    the render's shading in all but ``shading_dropout`` of them), query points (Q, 3), vertex ids
     (Q,), target steps (Q, 3), normalised."""
     from meshreg.image_render import augment_mask, framing_camera, render
 
@@ -143,6 +174,8 @@ def make_image_sample(verts: np.ndarray, faces: np.ndarray, cfg: ImageLvdConfig,
                          fill=cfg.fill, rng=rng, jitter=0.08)
     out = render(verts.astype(np.float64), faces, cam, rng)
     mask = augment_mask(out.mask, rng, rng.uniform(0.3, 1.0)) if rng.uniform() < 0.5 else out.mask
+    shaded = cfg.shading and rng.uniform() >= cfg.shading_dropout  # no draw without shading: old streams hold
+    inputs = network_input(mask, out.image if shaded else None, cfg)
     gt = normalised_truth(verts, cam)
     vid = rng.integers(0, len(verts), n_query)
     u = rng.uniform(0, 1, (n_query, 1)) ** 0.5
@@ -151,11 +184,11 @@ def make_image_sample(verts: np.ndarray, faces: np.ndarray, cfg: ImageLvdConfig,
     step = gt[vid] - q
     norm = np.linalg.norm(step, axis=1, keepdims=True)
     step = step * np.minimum(1.0, cfg.clip / np.maximum(norm, 1e-9))
-    return mask[None].astype(np.float32), q.astype(np.float32), vid.astype(np.int64), step.astype(np.float32)
+    return inputs, q.astype(np.float32), vid.astype(np.int64), step.astype(np.float32)
 
 
 def make_image_batch(pool, cfg: ImageLvdConfig, rng: np.random.Generator, batch: int, n_query: int = 2048):
-    """Stacked tensors: masks (B, 1, R, R), q (B, Q, 3), vid (B, Q), target (B, Q, 3)."""
+    """Stacked tensors: inputs (B, C, R, R), q (B, Q, 3), vid (B, Q), target (B, Q, 3)."""
     items = [make_image_sample(pool.bodies[rng.integers(len(pool.bodies))], pool.faces, cfg, rng, n_query) for _ in range(batch)]
     return tuple(torch.from_numpy(np.stack(x)) for x in zip(*items))
 

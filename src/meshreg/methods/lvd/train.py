@@ -34,6 +34,7 @@ class TrainConfig:
     threads: int = 0  # torch threads; 0: torch's default
     model: dict = dataclasses.field(default_factory=dict)  # LvdConfig (or ImageLvdConfig) overrides
     kind: str = "scan"  # "scan": LVD on point clouds; "image": single-image LVD on masks (issue 9)
+    init: str = ""  # warm start from these weights (.safetensors); new input channels start at zero
 
     @classmethod
     def from_file(cls, path) -> "TrainConfig":
@@ -94,6 +95,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
     else:
         mcfg, batch_fn = LvdConfig(**cfg.model), make_batch
         model = LVD(body.rest_vertices(), mcfg)
+    if cfg.init:
+        warm_start(model, cfg.init)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
     ckpt = out / "checkpoint.safetensors"
@@ -155,6 +158,29 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
         bar.close()
     checkpoint()
     return meta
+
+
+def warm_start(model: torch.nn.Module, path) -> None:
+    """Load weights into ``model`` where names match; a tensor that grew along its input-channel axis
+    (dim 1, e.g. a shading channel added to the first convolution) keeps the old slice and is zero
+    in the new part, so the warm-started model first predicts exactly what the old one did."""
+    from meshreg.errors import MeshregError
+    from meshreg.weights import load_weights
+
+    old, _ = load_weights(path)
+    state = model.state_dict()
+    for k, v in old.items():
+        if k not in state:
+            raise MeshregError(f"{path}: has {k}, which this model does not")
+        t = state[k]
+        if t.shape == v.shape:
+            t.copy_(v)
+        elif t.dim() > 1 and t.shape[0] == v.shape[0] and t.shape[2:] == v.shape[2:] and t.shape[1] > v.shape[1]:
+            t.zero_()
+            t[:, : v.shape[1]] = v
+        else:
+            raise MeshregError(f"{path}: {k} is {tuple(v.shape)}, this model's {tuple(t.shape)}")
+    model.load_state_dict(state)
 
 
 def plot_losses(losses, path):
