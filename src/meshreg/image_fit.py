@@ -21,6 +21,7 @@ v up, d depth) and a framed (R, R) mask (:func:`meshreg.image_infer.frame_mask`)
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 from scipy import ndimage
@@ -59,23 +60,42 @@ def silhouette_iou(pixels: np.ndarray, depth: np.ndarray, faces: np.ndarray, mas
     return float((proj & mask).sum() / max(1, (proj | mask).sum())), proj
 
 
+@functools.lru_cache(maxsize=4)
+def _regulariser(n: int, faces_bytes: bytes, shape: tuple, smooth: float, hold: float):
+    """Upper triangle (CSC, sorted) of smooth L^T L + hold I and the data positions of its diagonal.
+
+    The normal matrix keeps this pattern (the diagonal is always there) and the weights change only
+    its diagonal, so it is ordered and analysed once and refactored numerically in each round."""
+    import scipy.sparse as sp
+
+    from meshreg.geometry import uniform_laplacian
+
+    lap = uniform_laplacian(n, np.frombuffer(faces_bytes, np.int64).reshape(shape))
+    reg = sp.triu(smooth * (lap.T @ lap) + hold * sp.eye(n)).tocsc()
+    reg.sort_indices()
+    cols = np.repeat(np.arange(n), np.diff(reg.indptr))  # the column of each stored entry
+    diag = np.flatnonzero(reg.indices == cols)
+    if len(diag) != n:
+        raise ValueError("the snap needs hold > 0 (a full diagonal)")
+    return reg, diag
+
+
 def snap_to_silhouette(x: np.ndarray, faces: np.ndarray, mask: np.ndarray, opts: SnapOptions | None = None):
     """LVD's normalised vertices x (V, 3) moved in (u, v) onto a framed (R, R) bool mask.
 
     Returns (vertices (V, 3), history: per round the IoU before it and the pulled counts).
     """
+    import qdldl
     import scipy.sparse as sp
-    from scipy.sparse.linalg import splu
-
-    from meshreg.geometry import uniform_laplacian
 
     opts = opts or SnapOptions()
     res = mask.shape[0]
     inside = np.asarray(mask, bool)
     _, (near_r, near_c) = ndimage.distance_transform_edt(~inside, return_indices=True)
     n = len(x)
-    lap = uniform_laplacian(n, faces)
-    reg = opts.smooth * (lap.T @ lap) + opts.hold * sp.eye(n)
+    faces = np.ascontiguousarray(faces, np.int64)
+    reg, diag_pos = _regulariser(n, faces.tobytes(), faces.shape, opts.smooth, opts.hold)
+    solver = None
     base = to_pixels(x[:, :2], res)
     d = np.zeros((n, 2))
     history = []
@@ -109,9 +129,16 @@ def snap_to_silhouette(x: np.ndarray, faces: np.ndarray, mask: np.ndarray, opts:
         history.append({"round": r, "iou": iou, "outside": len(out), "uncovered": len(q)})
         if not len(ids):
             break
-        a = (sp.diags(wsum) + reg).tocsc()
+        data = reg.data.copy()
+        data[diag_pos] += wsum
+        a = sp.csc_matrix((data, reg.indices, reg.indptr), shape=(n, n))
+        if solver is None:
+            solver = qdldl.Solver(a, upper=True)
+        else:
+            solver.update(a, upper=True)
         # min sum w |base + d - t|^2 + reg(d): (W + R) d = sum w t - W base
-        d = splu(a).solve(wt - wsum[:, None] * base)
+        rhs = wt - wsum[:, None] * base
+        d = np.stack([solver.solve(np.ascontiguousarray(rhs[:, k])) for k in range(2)], 1)
     out_x = x.copy()
     uv = base + d
     out_x[:, 0] = uv[:, 0] / res * 2 - 1
