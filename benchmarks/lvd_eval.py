@@ -46,6 +46,11 @@ def main():
             row[method] = {"v2v_mean_mm": metrics.v2v(reg.vertices, case.gt, 1.0)["v2v_mean_mm"], "seconds": time.perf_counter() - t}
             if method == "lvd":
                 row[method]["lvd_seconds"] = reg.timings["lvd"]
+            if method == "hybrid":
+                a = reg.info["prealign"]
+                row[method].update({k: a.get(k) for k in ("hybrid_choice", "hybrid_scores", "anny_fit_scores", "anny_max_joint_deg",
+                                                          "hybrid_decision")})
+                row[method]["timings"] = {k: round(v, 3) for k, v in reg.timings.items()}
         rows.append(row)
         print(name, {m: round(row[m]["v2v_mean_mm"], 1) for m in args.methods.split(",")}, flush=True)
     summary = {m: {"v2v_median_mm": float(np.median([r[m]["v2v_mean_mm"] for r in rows])),

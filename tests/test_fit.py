@@ -48,6 +48,27 @@ def test_forward_is_anny(anny, dtype):
     assert np.abs(out - ref).max() < (1e-4 if dtype == torch.float32 else 1e-9)
 
 
+def test_linear_rest_model_matches_anny_near_its_phenotype(anny):
+    """The linearised rest model is Anny's at its phenotype, close nearby, and differentiable;
+    at the top of the phenotype range it differentiates backwards."""
+    from meshreg.anny_params import linear_rest_model, rest_model
+
+    rng = np.random.default_rng(4)
+    for ph0 in (torch.tensor(rng.uniform(0.2, 0.8, (1, 6))), torch.ones(1, 6)):
+        lin = linear_rest_model(ph0)
+        with torch.no_grad():
+            exact0 = rest_model(ph0)
+        assert torch.allclose(lin(ph0)["rest_vertices"], exact0["rest_vertices"], atol=1e-12)
+        ph = (ph0 - 0.01 * torch.tensor(rng.uniform(0, 1, (1, 6)))).requires_grad_()
+        near = lin(ph)
+        with torch.no_grad():
+            exact = rest_model(ph)
+        assert (near["rest_vertices"] - exact["rest_vertices"]).norm(dim=-1).max() < 2e-4  # 0.2 mm
+        assert (near["rest_bone_poses"] - exact["rest_bone_poses"]).abs().max() < 1e-3
+        near["rest_vertices"].square().sum().backward()
+        assert torch.isfinite(ph.grad).all() and ph.grad.abs().max() > 0
+
+
 def test_gradients_finite_on_degenerate_input(anny):
     """A target collapsed to one point (and one full of NaN) gives finite gradients and a finite fit."""
     from meshreg.anny_fit import FitOptions, _Problem, _robust, fit_correspondences

@@ -112,9 +112,13 @@ def test_cli_image_end_to_end_and_refusals(tmp_path):
     assert mesh.is_mesh and mesh.points.shape == (len(v), 3)
     assert (tmp_path / "body_overlay.png").exists()
     rep = json.loads((tmp_path / "r.json").read_text())
-    assert rep["mask_iou"] > 0.6 and rep["iterations"] >= 1
-    r = _cli("image", str(tmp_path / "photo.png"), "--mask", str(tmp_path / "mask.png"), "-o", str(tmp_path / "b2.obj"))
+    assert rep["mask_iou"] > 0.6 and rep["iterations"] >= 1 and rep["snapped"]
+    assert rep["mask_iou"] > rep["mask_iou_lvd"]  # the silhouette snap moved the mesh onto the mask
+    r = _cli("image", str(tmp_path / "photo.png"), "--mask", str(tmp_path / "mask.png"), "-o", str(tmp_path / "b2.obj"),
+             "--no-snap", "--report", str(tmp_path / "r2.json"))
     assert r.returncode == 0, r.stderr
+    rep = json.loads((tmp_path / "r2.json").read_text())
+    assert not rep["snapped"] and rep["mask_iou"] == rep["mask_iou_lvd"]
     Image.fromarray(np.zeros((50, 50), np.uint8)).save(tmp_path / "empty.png")
     (tmp_path / "junk.png").write_bytes(b"not an image")
     for args, msg in (([str(tmp_path / "photo.png"), "-o", str(tmp_path / "x.ply")], "needs --mask"),

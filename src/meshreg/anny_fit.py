@@ -48,6 +48,7 @@ class FitOptions:
     scan_corr_rounds: float = 3  # rounds over which the pull toward the correspondences fades out
     scan_shape_every: int = 1  # the phenotype moves in every n-th round (the others reuse its rest model)
     offset_smooth: float = 4.0
+    linear_rest: bool = True  # while the phenotype moves, use Anny's rest model linearised at each stage's start
 
     def as_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
@@ -126,19 +127,23 @@ class _Problem:
         if bones is not None and len(bones):
             mask[bones] = 1.0
         tensors = [getattr(self, v) for v in variables]
-        rest = None
+        rest, linear = None, None
         if "u" not in variables:  # the phenotype is held: its rest model once
             from meshreg.anny_params import rest_model
 
             with torch.no_grad():
                 rest = rest_model(self.phenotype()[None])
+        elif self.opts.linear_rest:  # it moves: a linearisation at the start (the reported body is exact)
+            from meshreg.anny_params import linear_rest_model
+
+            linear = linear_rest_model(self.phenotype()[None])
         opt = torch.optim.LBFGS(tensors, lr=1.0, max_iter=iters, history_size=20, line_search_fn="strong_wolfe",
                                 tolerance_grad=1e-10, tolerance_change=1e-13)
         last = [np.inf]
 
         def closure():
             opt.zero_grad()
-            loss = loss_fn(self.body(rest)) + self.prior()
+            loss = loss_fn(self.body(rest if linear is None else linear(self.phenotype()[None]))) + self.prior()
             loss.backward()
             if self.pose.grad is not None:
                 self.pose.grad.mul_(mask)

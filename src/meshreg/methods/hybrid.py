@@ -13,9 +13,6 @@
 4. If even the best body explains the scan badly (``FALLBACK_SCORE``), or the fitted pose is
    close to rest (``MILD_POSE_DEG``: there NICP alone from the rest template needs no twist of
    the limbs found and is often more exact), NICP alone runs too and the better fit wins.
-   Near rest it runs first, right after the first view's body, and when it already explains the
-   scan well (``NICP_FIRST_SCORE``) the turned views, the refinement and the NICP from the body
-   are skipped.
 """
 from __future__ import annotations
 
@@ -31,7 +28,6 @@ SKIP_LEVELS = 2  # NICP stiffness levels skipped when starting from the fitted b
 FIT_ITERS = (10, 20, 30)
 MILD_POSE_DEG = 30.0  # fitted limb rotations all below this: NICP alone also runs, the better fit wins
 GOOD_FIT = 0.03  # metres: a fit_score of LVD's explained body below this needs no turned view
-NICP_FIRST_SCORE = 0.01  # metres: NICP alone (run first on a near-rest pose) this good is kept; None: never first
 VIEWS = ((0.0,), (180.0,), (180.0, 90.0, 270.0))  # degrees about the vertical, tried in turn while the fit is poor
 
 
@@ -97,16 +93,6 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
         return fits[best][4]
 
     try_views(VIEWS[0])
-    alone = None
-    if NICP_FIRST_SCORE is not None and max_limb_deg(fits[0.0][1]) < MILD_POSE_DEG:
-        alone = _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings, "fallback_")
-        s_alone = fit_score(alone["result"][0], target.points)
-        if s_alone < NICP_FIRST_SCORE:
-            alone["align"] = {**alone["align"], "lvd": predictions[0.0][2], "anny_fit_scores": {"0deg": round(fits[0.0][0], 5)},
-                              "anny_max_joint_deg": round(max_limb_deg(fits[0.0][1]), 1),
-                              "hybrid_scores": {"nicp": round(s_alone, 5)}, "hybrid_choice": "nicp",
-                              "hybrid_decision": "near-rest pose and NICP alone explains the scan: the Anny path was skipped"}
-            return alone
     if min(f[0] for f in fits.values()) > GOOD_FIT:  # LVD may have confused front and back
         try_views(VIEWS[1])
     body_score, params, body_v = refine_best()
@@ -132,8 +118,7 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     # NICP alone from the rest template: competitive near the rest pose (no limb twist to find)
     # and a last resort when the learned start looks wrong
     if body_score > FALLBACK_SCORE or bent < MILD_POSE_DEG:
-        if alone is None:
-            alone = _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings, "fallback_")
+        alone = _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings, "fallback_")
         s_alone = fit_score(alone["result"][0], target.points)
         info["hybrid_scores"]["nicp"] = round(s_alone, 5)
         if s_alone < score:
