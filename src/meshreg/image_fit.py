@@ -37,7 +37,7 @@ class SnapOptions:
     128-pixel framing (a pull farther than max_px is taken for a mask error and ignored); smooth:
     Laplacian weight; hold: pull toward no displacement."""
 
-    rounds: int = 6
+    rounds: int = 4
     sigma_px: float = 2.0
     max_px: float = 1e9
     smooth: float = 20.0
