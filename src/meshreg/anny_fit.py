@@ -48,7 +48,7 @@ class FitOptions:
     scan_corr_rounds: float = 3  # rounds over which the pull toward the correspondences fades out
     scan_shape_every: int = 1  # the phenotype moves in every n-th round (the others reuse its rest model)
     offset_smooth: float = 4.0
-    linear_rest: bool = True  # while the phenotype moves, use Anny's rest model linearised at each stage's start
+    linear_rest: bool = False  # linearised rest model while the phenotype moves: faster, mixed accuracy (BENCHMARKS)
 
     def as_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
