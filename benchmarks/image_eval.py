@@ -11,6 +11,7 @@ gets the render's shaded image with the mask ("shaded").
 """
 import argparse
 import json
+import os
 import time
 
 import numpy as np
@@ -34,7 +35,7 @@ def main():
     from meshreg.image_render import augment_mask, framing_camera, render
     from meshreg.metrics import per_vertex_error_mm
 
-    torch.set_num_threads(int(__import__("os").environ.get("THREADS", "2")))
+    torch.set_num_threads(int(os.environ.get("THREADS", "2")))
     model = image_infer.load_model(args.weights)
     res = model.cfg.res
     faces = body.faces()

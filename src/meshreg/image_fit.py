@@ -33,13 +33,11 @@ TOLERANCE_PX = 0.71  # px: a vertex this close to a mask pixel's centre is on th
 
 @dataclasses.dataclass
 class SnapOptions:
-    """rounds: ICP rounds; sigma_px: robust scale and max_px: the farthest pull, both in pixels of a
-    128-pixel framing (a pull farther than max_px is taken for a mask error and ignored); smooth:
+    """rounds: ICP rounds; sigma_px: robust scale in pixels of a 128-pixel framing; smooth:
     Laplacian weight; hold: pull toward no displacement."""
 
     rounds: int = 4
     sigma_px: float = 2.0
-    max_px: float = 1e9
     smooth: float = 20.0
     hold: float = 1e-3
 
@@ -53,7 +51,8 @@ def to_pixels(uv: np.ndarray, res: int) -> np.ndarray:
 
 
 def silhouette_iou(pixels: np.ndarray, depth: np.ndarray, faces: np.ndarray, mask: np.ndarray) -> tuple[float, np.ndarray]:
-    """IoU of the mesh at pixels (V, 2) with a (H, W) bool mask, and the mesh's own (H, W) mask."""
+    """IoU of the mesh at pixels (V, 2) (depth (V,) orders the triangles) with a (H, W) bool mask,
+    and the mesh's own (H, W) mask."""
     from meshreg.image_render import rasterise
 
     proj = rasterise(pixels, depth, faces, mask.shape).mask
@@ -121,7 +120,7 @@ def snap_to_silhouette(x: np.ndarray, faces: np.ndarray, mask: np.ndarray, opts:
         tgt = tgt + gap * (np.minimum(dist, TOLERANCE_PX) / np.maximum(dist, 1e-12))[:, None]
         res2 = np.square(np.maximum(dist - TOLERANCE_PX, 0.0))
         unit = res / 128.0  # pixels of this framing per pixel of a 128 one
-        w = np.where(res2 < (opts.max_px * unit) ** 2, 1.0 / (1.0 + res2 / (opts.sigma_px * unit) ** 2), 0.0)
+        w = 1.0 / (1.0 + res2 / (opts.sigma_px * unit) ** 2)
         cell = ri[out] * res + ci[out]  # the outside vertices of one pixel share one pixel's weight
         w[: len(out)] /= np.bincount(cell, minlength=res * res)[cell]
         wsum = np.bincount(ids, w, n)

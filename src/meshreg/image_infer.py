@@ -15,6 +15,8 @@ import numpy as np
 import torch
 
 from meshreg.errors import MeshregError
+from meshreg.image_fit import silhouette_iou as mask_iou  # noqa: F401  (IoU of a projected mesh with a mask)
+from meshreg.image_fit import to_pixels
 
 NOMINAL_M = 1.7
 MODEL = Path(__file__).parent / "models" / "lvd_image.safetensors"
@@ -132,16 +134,8 @@ def predict_mask(model, mask: np.ndarray, image: np.ndarray | None = None, snap:
 
 def normalised_to_pixels(x: np.ndarray, framing: np.ndarray, res: int) -> np.ndarray:
     """(V, 2) input-pixel (col, row) of normalised vertices x (V, 3) under a :func:`frame_mask` affine."""
-    col, row = (x[:, 0] + 1) / 2 * res, (1 - x[:, 1]) / 2 * res
-    return np.stack([framing[0, 0] * col + framing[0, 2], framing[1, 1] * row + framing[1, 2]], 1)
-
-
-def mask_iou(pixels: np.ndarray, depth: np.ndarray, faces: np.ndarray, mask: np.ndarray) -> tuple[float, np.ndarray]:
-    """IoU of the mesh projected at input pixels (V, 2) with a (H, W) mask, and the projected mask."""
-    from meshreg.image_render import rasterise
-
-    proj = rasterise(pixels, depth, faces, mask.shape).mask
-    return float((proj & mask).sum() / max(1, (proj | mask).sum())), proj
+    framed = to_pixels(x[:, :2], res)
+    return framed * np.diag(framing[:, :2]) + framing[:, 2]
 
 
 def write_overlay(path, image: np.ndarray, projected: np.ndarray, mask: np.ndarray, forbid=()) -> None:
