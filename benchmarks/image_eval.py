@@ -3,11 +3,15 @@ scale and translation alignment, inference time, and how they change with mask n
 
     .venv/bin/python benchmarks/image_eval.py --json benchmarks/results/image.json
 
-Cases: seeds 8000+ (training draws its bodies from seed 0's stream), random phenotype, pose wideness
+Cases: 100 by default, seeds 8000+ (training draws its bodies from seed 0's stream), random phenotype, pose wideness
 uniform in [0, 1], facing the camera within the model's yaw range (75 degrees), 128 x 128 masks framed as in training with 8% jitter; each mask also with
 segmentation-like errors of strength 0.5 and 1.0 (meshreg.image_render.augment_mask). Each input is
 measured as LVD predicts it and after the silhouette snap (meshreg.image_fit); a shading model also
 gets the render's shaded image with the mask ("shaded").
+
+The spread between cases is wide (10-400 mm V2V), so the summary gives each median with a bootstrap
+90% interval and the share of cases within the targets (IoU >= 0.85, V2V <= 60 mm): on 20 cases
+that interval was 41-94 mm, too wide to decide a 60 mm target.
 """
 import argparse
 import json
@@ -25,9 +29,17 @@ def align_scale_translation(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return a * xc + y.mean(0)
 
 
+def describe(values, draws: int = 2000) -> dict:
+    """Median, mean and the bootstrap 90% interval of the median (fixed seed) of a list of floats."""
+    x = np.asarray(values, np.float64)
+    boot = np.median(x[np.random.default_rng(0).integers(0, len(x), (draws, len(x)))], 1)
+    lo, hi = np.percentile(boot, [5, 95])
+    return {"median": float(np.median(x)), "mean": float(np.mean(x)), "median_90ci": [float(lo), float(hi)]}
+
+
 def main():
     p = argparse.ArgumentParser()
-    p.add_argument("--cases", type=int, default=20)
+    p.add_argument("--cases", type=int, default=100)
     p.add_argument("--json")
     p.add_argument("--weights", default=None)
     args = p.parse_args()
@@ -73,8 +85,10 @@ def main():
     for given in sorted({x["input"] for x in rows}):
         for s in (0.0, 0.5, 1.0):
             r = [x for x in rows if x["noise"] == s and x["input"] == given]
-            summary[f"{given} {s}"] = {m: {"median": float(np.median([x[m] for x in r])), "mean": float(np.mean([x[m] for x in r]))}
-                                       for m in metrics}
+            summary[f"{given} {s}"] = {m: describe([x[m] for x in r]) for m in metrics}
+            summary[f"{given} {s}"]["within_targets"] = {
+                "iou>=0.85": float(np.mean([x["snap_iou"] >= 0.85 for x in r])),
+                "v2v<=60mm": float(np.mean([x["snap_v2v_mm"] <= 60 for x in r]))}
     print(json.dumps(summary, indent=1))
     if args.json:
         from meshreg.io_utils import save_json
