@@ -1,6 +1,7 @@
-"""Hands (issue 3, item 5): NICP with the ``anny-hand`` template on synthetic hand scans, vs trimesh.
+"""Hands (issue 3, item 5): the ``anny-hand`` template on synthetic hand scans: NICP alone, the hand
+LVD alone and the hybrid (LVD, then NICP), vs trimesh's ``nricp_amberg``.
 
-    .venv/bin/python benchmarks/hand_eval.py [--json OUT] [--seeds N]
+    .venv/bin/python benchmarks/hand_eval.py [--json OUT] [--seeds N] [--methods nicp,lvd,hybrid]
 
 Ground truth: Anny's body with a random phenotype and random finger curls (each finger joint bent
 toward the palm by up to ``curl`` x 90 degrees, spread +-10 degrees, the wrist within its limits),
@@ -15,105 +16,77 @@ import time
 
 import numpy as np
 
-from meshreg import body, geometry, poses
+from meshreg import hands
 from meshreg.scan import Scan
 
 CASES = [("hand_open", 0.0, "full"), ("hand_curled", 0.5, "full"), ("hand_fist", 1.0, "full"), ("hand_curled_view", 0.5, "partial")]
 
 
-def curl_axes() -> dict:
-    """{finger bone: unit axis} about which a positive angle bends it toward the palm (rest pose)."""
-    m = body.anny_model()
-    labels = m.bone_labels
-    import torch
-
-    with torch.no_grad():
-        heads = m(pose_parameters=body.identity_pose(1), phenotype_kwargs=torch.full((1, 6), 0.5, dtype=torch.float64))["bone_poses"][0, :, :3, 3].numpy()
-    idx, _ = body.hand_subset("R")
-    hand = body.rest_vertices()[idx]
-    palm = np.array([heads[labels.index(f"metacarpal{k}.R")] for k in (1, 2, 3, 4)] + [heads[labels.index("wrist.R")]])
-    centre = hand.mean(axis=0)
-    n = np.linalg.svd(palm - palm.mean(0))[2][2]  # palm normal, up to sign
-    axes = {}
-    for f in range(1, 6):
-        for j in (1, 2, 3):
-            b = f"finger{f}-{j}.R"
-            child = f"finger{f}-{j + 1}.R" if j < 3 else None
-            tip = heads[labels.index(child)] if child else heads[labels.index(b)] + (heads[labels.index(b)] - heads[labels.index(f"finger{f}-{j - 1}.R")])
-            d = tip - heads[labels.index(b)]
-            a = np.cross(d, n)
-            a /= np.linalg.norm(a)
-            # the sign that brings the tip nearer the hand's centre
-            import roma
-            import torch
-
-            r = roma.rotvec_to_rotmat(torch.as_tensor(a * 0.5)).numpy()
-            moved = heads[labels.index(b)] + r @ d
-            if np.linalg.norm(moved - centre) > np.linalg.norm(tip - centre):
-                a = -a
-            axes[b] = a
-    return axes
-
-
 def hand_case(seed: int, curl: float, kind: str, n_points: int = 20_000):
     """(scan, ground truth (H, 3)) in metres."""
     rng = np.random.default_rng(seed)
-    labels = body.bone_labels()
-    angles = {"wrist.R": np.deg2rad([rng.uniform(-30, 30), rng.uniform(-15, 15), rng.uniform(-20, 20)])}
-    for b, a in curl_axes().items():
-        bend = rng.uniform(0.6, 1.0) * curl * np.deg2rad(90 if not b.startswith("finger1") else 50)
-        spread = np.deg2rad(rng.uniform(-10, 10)) if b.endswith("-1.R") else 0.0
-        angles[b] = a * bend + np.array([0.0, 0.0, spread])
-    pose = poses.angles_to_pose(angles, labels)
-    verts = body.pose_bodies(rng.uniform(0, 1, (1, 6)), pose)[0]
-    idx, faces = body.hand_subset("R")
-    hand = verts[idx]
+    pose = hands.hand_pose(rng, curl)
+    hand = hands.posed_hands(rng.uniform(0, 1, (1, 6)), pose)[0]
     yaw = np.deg2rad(rng.uniform(-180, 180))
     c, s = np.cos(yaw), np.sin(yaw)
     hand = (hand - hand.mean(0)) @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]).T + rng.uniform(-0.5, 0.5, 3)
-    from meshreg.synth import visible_from
-
-    pts, fid, _ = geometry.sample_surface(hand, faces, n_points * (3 if kind == "partial" else 1), rng)
-    nrm = geometry.face_normals(hand, faces)[fid]
-    if kind == "partial":
-        keep = visible_from(pts, nrm, rng.uniform(-180, 180), pixel=0.002)
-        pts, nrm = pts[keep], nrm[keep]
-    pts = pts + rng.normal(size=pts.shape) * 0.001 / np.sqrt(3)
+    pts, nrm = hands.hand_scan(hand, rng, n_points, partial=kind == "partial")
     return Scan(points=pts, normals=nrm), hand
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--json")
-    ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--methods", default="nicp,lvd,hybrid", help="ours, comma-separated")
+    ap.add_argument("--no-peer", action="store_true")
+    ap.add_argument("--weights", help="a hand LVD other than the shipped one")
+    ap.add_argument("--seed0", type=int, default=7000, help="first seed (7000: the held-out cases; dev runs use others)")
+    ap.add_argument("--start", default="lvd", help="the hybrid's NICP start: lvd or landmarks")
     args = ap.parse_args()
     import trimesh
     from trimesh.registration import nricp_amberg
 
     from meshreg.api import register
+    from meshreg.methods import hybrid
+    from meshreg.methods.lvd import infer
     from meshreg.template import load_template
 
+    if args.weights:  # the API loads the shipped model by template name: point it elsewhere
+        model = infer.load_model(args.weights)
+        infer.load_model = lambda path=None, template="anny": model
+    if args.start != "lvd":
+        run_hand = hybrid.run_hand
+        hybrid.run_hand = lambda *a, **k: run_hand(*a, **k, start=args.start)
+    methods = args.methods.split(",")
     tmpl = load_template("anny-hand")
-    register(hand_case(1, 0.2, "full")[0], template=tmpl, method="nicp")  # warm-up
+    for m in methods:
+        register(hand_case(1, 0.2, "full")[0], template=tmpl, method=m)  # warm-up
     rows = []
     for i, (name, curl, kind) in enumerate(CASES):
         for k in range(args.seeds):
-            seed = 7000 + 10 * i + k
+            seed = args.seed0 + 10 * i + k
             scan, gt = hand_case(seed, curl, kind)
-            t = time.perf_counter()
-            reg = register(scan, template=tmpl, method="nicp")
-            ours_s = time.perf_counter() - t
-            ours = float(np.linalg.norm(reg.vertices - gt, axis=1).mean() * 1000)
-            src = trimesh.Trimesh(tmpl.vertices - tmpl.vertices.mean(0) + scan.points.mean(0), tmpl.faces, process=False)
-            t = time.perf_counter()
-            peer_v = nricp_amberg(src, scan.points, use_faces=False)
-            peer_s = time.perf_counter() - t
-            peer = float(np.linalg.norm(np.asarray(peer_v) - gt, axis=1).mean() * 1000)
-            rows.append({"case": f"{name}_{k}", "seed": seed, "ours_mm": ours, "ours_s": ours_s, "peer_mm": peer, "peer_s": peer_s,
-                         "yaw_found_deg": reg.info["prealign"].get("yaw_deg")})
-            print(f"{name}_{k}: ours {ours:.1f} mm {ours_s:.1f} s | peer {peer:.1f} mm {peer_s:.1f} s", flush=True)
-    summary = {"ours_median_mm": float(np.median([r["ours_mm"] for r in rows])), "peer_median_mm": float(np.median([r["peer_mm"] for r in rows])),
-               "ours_median_s": float(np.median([r["ours_s"] for r in rows])), "peer_median_s": float(np.median([r["peer_s"] for r in rows]))}
+            row = {"case": f"{name}_{k}", "seed": seed}
+            for m in methods:
+                t = time.perf_counter()
+                reg = register(scan, template=tmpl, method=m)
+                row[f"{m}_s"] = time.perf_counter() - t
+                row[f"{m}_mm"] = float(np.linalg.norm(reg.vertices - gt, axis=1).mean() * 1000)
+            if not args.no_peer:
+                src = trimesh.Trimesh(tmpl.vertices - tmpl.vertices.mean(0) + scan.points.mean(0), tmpl.faces, process=False)
+                t = time.perf_counter()
+                peer_v = nricp_amberg(src, scan.points, use_faces=False)
+                row["peer_s"] = time.perf_counter() - t
+                row["peer_mm"] = float(np.linalg.norm(np.asarray(peer_v) - gt, axis=1).mean() * 1000)
+            rows.append(row)
+            print(row["case"] + ": " + " | ".join(f"{m} {row[m + '_mm']:.1f} mm {row[m + '_s']:.2f} s"
+                                                  for m in methods + ([] if args.no_peer else ["peer"])), flush=True)
+    names = methods + ([] if args.no_peer else ["peer"])
+    summary = {f"{m}_median_{u}": float(np.median([r[f"{m}_{u}"] for r in rows])) for m in names for u in ("mm", "s")}
+    for m in names:
+        for name, _, _ in CASES:
+            summary[f"{m}_median_mm_{name}"] = float(np.median([r[f"{m}_mm"] for r in rows if r["case"].rsplit("_", 1)[0] == name]))
     print(json.dumps(summary))
     if args.json:
         from meshreg.io_utils import save_json

@@ -84,12 +84,12 @@ def _register(scan, template, method, landmarks, units, up, options, progress, s
         return _finish(scan, frame, fit["template"], target, *fit["result"], method, fit["history"], timings,
                        opts.as_dict(), fit["align"], t0, lm), target, frame
 
-    if tmpl.name != "anny":
-        raise MeshregError(f"--method {method} is trained for the anny template; use --method nicp with other templates")
+    if tmpl.name not in ("anny", "anny-hand"):
+        raise MeshregError(f"--method {method} is trained for the anny and anny-hand templates; use --method nicp with other templates")
     from meshreg.methods.lvd.infer import load_model, predict
 
     t = time.perf_counter()
-    model = load_model()
+    model = load_model(template=tmpl.name)
     timings["lvd_load"] = time.perf_counter() - t
     if method == "lvd":
         t = time.perf_counter()
@@ -101,7 +101,8 @@ def _register(scan, template, method, landmarks, units, up, options, progress, s
                        {"lvd": lvd_info}, t0, lm), target, frame
     from meshreg.methods import hybrid
 
-    fit = hybrid.run(tmpl, target, model, opts, lm, seed, progress, deadline, timings)
+    run = hybrid.run if tmpl.name == "anny" else hybrid.run_hand
+    fit = run(tmpl, target, model, opts, lm, seed, progress, deadline, timings)
     return _finish(scan, frame, fit["template"], target, *fit["result"], method, fit["history"], timings,
                    {**opts.as_dict(), "lvd": model.cfg.as_dict()}, fit["align"], t0, fit["landmarks"]), target, frame
 

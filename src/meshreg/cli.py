@@ -136,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--plot", help="only plot LVD's convergence (error per iteration, per body part) to this PNG")
 
     t = sub.add_parser("train", help="train a learned method on synthetic Anny data")
-    t.add_argument("model", choices=["lvd", "lvd-image", "garment-gcn"])
+    t.add_argument("model", choices=["lvd", "lvd-hand", "lvd-image", "garment-gcn"])
     t.add_argument("--config", help="JSON of training settings (meshreg.methods.lvd.train.TrainConfig, or "
                                     "meshreg.garment_gcn.GcnTrainConfig for garment-gcn)")
     t.add_argument("--resume", action="store_true", help="continue from the checkpoint in the config's out folder")
@@ -491,16 +491,16 @@ def cmd_train(args) -> int:
     from meshreg.methods.lvd.train import TrainConfig, export_weights, train
 
     cfg = TrainConfig.from_file(args.config) if args.config else TrainConfig()
-    if args.model == "lvd-image":
-        cfg.kind = "image"
+    if args.model in ("lvd-image", "lvd-hand"):
+        cfg.kind = args.model[4:]
         if not args.config:
-            cfg.out = "runs/lvd_image"
+            cfg.out = f"runs/lvd_{cfg.kind}"
     meta = train(cfg, resume=args.resume)
     print(json.dumps({"steps": meta["step"], "seconds": round(meta["seconds"], 1),
                       "final_loss": meta["losses"][-1][1] if meta["losses"] else None, "out": cfg.out}))
     if args.export:
         card = export_weights(Path(cfg.out) / "checkpoint.safetensors", args.export,
-                              {"name": "lvd_image" if cfg.kind == "image" else "lvd_anny"})
+                              {"name": {"image": "lvd_image", "hand": "lvd_hand"}.get(cfg.kind, "lvd_anny")})
         print(f"wrote {args.export} (sha256 {card['sha256'][:12]}...)")
     return 0
 

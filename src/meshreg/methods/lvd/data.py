@@ -39,6 +39,39 @@ class BodyPool:
         k = self.rng.choice(len(self.bodies), n, replace=False)
         self.bodies[k] = self._draw()[:n]
 
+    def scan(self, verts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """A training scan (N, 3) of one posed body (V, 3)."""
+        return scan_points(verts, self.faces, rng)
+
+
+class HandPool(BodyPool):
+    """Posed right hands (P, H, 3) float32, metres (the ``anny-hand`` template's vertices): random
+    phenotype, finger curls and wrist turn (:func:`meshreg.hands.hand_pose`); the arm stays at rest."""
+
+    def __init__(self, size: int, rng: np.random.Generator, batch: int = 16):
+        from meshreg import body
+
+        super().__init__(size, rng, batch)
+        self.faces = body.hand_subset("R")[1]
+
+    def _draw(self) -> np.ndarray:
+        from meshreg import hands
+
+        ph = self.rng.uniform(0, 1, (self.batch, 6))
+        ps = torch.cat([hands.hand_pose(self.rng) for _ in range(self.batch)])
+        return hands.posed_hands(ph, ps).astype(np.float32)
+
+    def scan(self, verts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """A hand scan (N, 3): 8k points, 30% single-view, 0-1.5 mm noise, stray points in 20%."""
+        from meshreg import hands
+
+        pts, _ = hands.hand_scan(verts.astype(np.float64), rng, 8000, partial=rng.uniform() < 0.3,
+                                 noise_m=rng.uniform(0, 0.0015))
+        if rng.uniform() < 0.2:
+            lo, hi = verts.min(0) - 0.03, verts.max(0) + 0.03
+            pts = np.vstack([pts, rng.uniform(lo, hi, (int(rng.integers(1, 30)), 3))])
+        return pts
+
 
 def scan_points(verts: np.ndarray, faces: np.ndarray, rng: np.random.Generator, n_points: int = 12000,
                 partial_share: float = 0.3) -> np.ndarray:
@@ -57,15 +90,15 @@ def scan_points(verts: np.ndarray, faces: np.ndarray, rng: np.random.Generator, 
     return pts
 
 
-def make_sample(verts: np.ndarray, faces: np.ndarray, cfg: LvdConfig, rng: np.random.Generator, n_query: int = 2048):
-    """One training sample from posed vertices (V, 3).
+def make_sample(verts: np.ndarray, scan, cfg: LvdConfig, rng: np.random.Generator, n_query: int = 2048):
+    """One training sample from posed vertices (V, 3); ``scan(verts, rng)`` samples the points.
 
     Returns grid (C, R, R, R), query points (Q, 3), vertex ids (Q,), target steps (Q, 3), all normalised.
     """
     yaw = rng.uniform(-np.pi, np.pi)
     c, s = np.cos(yaw), np.sin(yaw)
     v = verts.astype(np.float64) @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]).T
-    pts = scan_points(v, faces, rng)
+    pts = scan(v, rng)
     pn, centre = normalise(pts, cfg)
     gt = (v - centre) / cfg.extent
     grid = distance_grid(pn, cfg)
@@ -83,5 +116,5 @@ def make_sample(verts: np.ndarray, faces: np.ndarray, cfg: LvdConfig, rng: np.ra
 
 def make_batch(pool: BodyPool, cfg: LvdConfig, rng: np.random.Generator, batch: int, n_query: int = 2048):
     """Stacked tensors: grid (B, C, R, R, R), q (B, Q, 3), vid (B, Q), target (B, Q, 3)."""
-    items = [make_sample(pool.bodies[rng.integers(len(pool.bodies))], pool.faces, cfg, rng, n_query) for _ in range(batch)]
+    items = [make_sample(pool.bodies[rng.integers(len(pool.bodies))], pool.scan, cfg, rng, n_query) for _ in range(batch)]
     return tuple(torch.from_numpy(np.stack(x)) for x in zip(*items))

@@ -14,17 +14,26 @@ import torch
 
 from meshreg.methods.lvd.model import LVD, LvdConfig, distance_grid, normalise
 
-WEIGHTS = Path(__file__).resolve().parents[2] / "models" / "lvd_anny.safetensors"
+MODELS = Path(__file__).resolve().parents[2] / "models"
+WEIGHTS = MODELS / "lvd_anny.safetensors"
+SHIPPED = {"anny": WEIGHTS, "anny-hand": MODELS / "lvd_hand.safetensors"}  # template name -> weights
 
 
-@functools.lru_cache(maxsize=2)
-def load_model(path: str | None = None) -> LVD:
-    """The LVD model for the Anny template from a verified safetensors file (default: shipped)."""
-    from meshreg import body
+def template_rest(kind: str) -> np.ndarray:
+    """(V, 3) rest vertices of the template a scan model of this kind ("scan", "hand") is for."""
+    from meshreg.template import load_template
+
+    return load_template("anny-hand" if kind == "hand" else "anny").vertices
+
+
+@functools.lru_cache(maxsize=4)
+def load_model(path: str | None = None, template: str = "anny") -> LVD:
+    """The LVD model from a verified safetensors file (default: the one shipped for ``template``,
+    "anny" or "anny-hand"); the card's training kind says which template's vertices it predicts."""
     from meshreg.weights import load_weights
 
-    tensors, card = load_weights(path or WEIGHTS)
-    model = LVD(body.rest_vertices(), LvdConfig(**card["model_config"]))
+    tensors, card = load_weights(path or SHIPPED[template])
+    model = LVD(template_rest(card.get("train_config", {}).get("kind", "scan")), LvdConfig(**card["model_config"]))
     model.load_state_dict(tensors)
     return model.eval()
 
@@ -65,12 +74,12 @@ def predict(model: LVD, target_points: np.ndarray, template, working_vertices: i
     return verts, conf, info
 
 
-def reference_prediction(model: LVD, count: int = 16) -> np.ndarray:
-    """(count, 3) descent result for a fixed input (the template's own rest vertices as the scan),
-    recorded in the model card so a loaded model can be checked against it."""
+def reference_prediction(model: LVD, count: int = 16, rest: np.ndarray | None = None) -> np.ndarray:
+    """(count, 3) descent result for a fixed input (the template's own rest vertices (V, 3) as the
+    scan; default Anny's body), recorded in the model card so a loaded model can be checked against it."""
     from meshreg import body
 
-    pn, _ = normalise(body.rest_vertices(), model.cfg)
+    pn, _ = normalise(body.rest_vertices() if rest is None else rest, model.cfg)
     grid = torch.from_numpy(distance_grid(pn, model.cfg))[None]
     with torch.no_grad():
         x, _, _ = model.descend(model.encoder(grid), model.rest_enc[:count], iters=5, tol=0.0)

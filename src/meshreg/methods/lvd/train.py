@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from meshreg.methods.lvd.data import BodyPool, make_batch
+from meshreg.methods.lvd.data import BodyPool, HandPool, make_batch
+from meshreg.methods.lvd.infer import template_rest
 from meshreg.methods.lvd.model import LVD, LvdConfig
 
 
@@ -33,7 +34,7 @@ class TrainConfig:
     ckpt_every: int = 250
     threads: int = 0  # torch threads; 0: torch's default
     model: dict = dataclasses.field(default_factory=dict)  # LvdConfig (or ImageLvdConfig) overrides
-    kind: str = "scan"  # "scan": LVD on point clouds; "image": single-image LVD on masks (issue 9)
+    kind: str = "scan"  # "scan": LVD on body scans; "hand": on hand scans (anny-hand); "image": single-image LVD (issue 9)
     init: str = ""  # warm start from these weights (.safetensors); new input channels start at zero
 
     @classmethod
@@ -94,7 +95,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
         model = ImageLVD(body.rest_vertices(), mcfg)
     else:
         mcfg, batch_fn = LvdConfig(**cfg.model), make_batch
-        model = LVD(body.rest_vertices(), mcfg)
+        model = LVD(template_rest(cfg.kind), mcfg)
     if cfg.init:
         warm_start(model, cfg.init)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -112,12 +113,12 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
         meta["train_config"] = dataclasses.asdict(cfg)
         rng.bit_generator.state = meta["rng_state"]
         torch.set_rng_state(torch.tensor(meta["torch_rng_state"], dtype=torch.uint8))
-    pool = BodyPool(cfg.pool, rng)
+    pool = (HandPool if cfg.kind == "hand" else BodyPool)(cfg.pool, rng)
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.steps, initial=meta["step"], desc="train lvd" + ("-image" if cfg.kind == "image" else ""), unit="step")
+        bar = tqdm(total=cfg.steps, initial=meta["step"], desc="train lvd" + ("" if cfg.kind == "scan" else "-" + cfg.kind), unit="step")
     t_start = time.perf_counter() - meta["seconds"]
     t_session = time.perf_counter()
     window = []
@@ -213,9 +214,12 @@ def export_weights(checkpoint: str | Path, out: str | Path, card: dict) -> dict:
         model.load_state_dict(tensors)
         check = {"what": "methods.lvd.image.reference_prediction(model, 16)", "values": image_reference(model.eval()).round(6).tolist()}
     else:
-        model = LVD(body.rest_vertices(), LvdConfig(**meta["model_config"]))
+        kind = meta["train_config"].get("kind", "scan")
+        model = LVD(template_rest(kind), LvdConfig(**meta["model_config"]))
         model.load_state_dict(tensors)
-        check = {"what": "reference_prediction(model, 16)", "values": reference_prediction(model.eval()).round(6).tolist()}
+        rest = template_rest(kind) if kind == "hand" else None
+        check = {"what": "reference_prediction(model, 16" + (", the anny-hand template's rest)" if rest is not None else ")"),
+                 "values": reference_prediction(model.eval(), 16, rest).round(6).tolist()}
     card = {**card, "check": check}
     card = {"model_config": meta["model_config"], "train_config": meta["train_config"], "steps": meta["step"],
             "train_seconds": round(meta["seconds"], 1), "final_loss": meta["losses"][-1][1] if meta["losses"] else None, **card}
