@@ -42,22 +42,17 @@ def main():
     ap.add_argument("--no-peer", action="store_true")
     ap.add_argument("--weights", help="a hand LVD other than the shipped one")
     ap.add_argument("--seed0", type=int, default=7000, help="first seed (7000: the held-out cases; dev runs use others)")
-    ap.add_argument("--start", default="lvd", help="the hybrid's NICP start: lvd or landmarks")
     args = ap.parse_args()
     import trimesh
     from trimesh.registration import nricp_amberg
 
     from meshreg.api import register
-    from meshreg.methods import hybrid
     from meshreg.methods.lvd import infer
     from meshreg.template import load_template
 
     if args.weights:  # the API loads the shipped model by template name: point it elsewhere
         model = infer.load_model(args.weights)
         infer.load_model = lambda path=None, template="anny": model
-    if args.start != "lvd":
-        run_hand = hybrid.run_hand
-        hybrid.run_hand = lambda *a, **k: run_hand(*a, **k, start=args.start)
     methods = args.methods.split(",")
     tmpl = load_template("anny-hand")
     for m in methods:

@@ -128,19 +128,16 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     return result
 
 
-HAND_SKIP_LEVELS = 2  # NICP stiffness levels skipped when starting from LVD's hand
+HAND_SKIP_LEVELS = 0  # NICP stiffness levels skipped when starting from LVD's hand (0-2 measured within 0.7 mm)
 
 
-def run_hand(tmpl, target, model, opts, lm, seed, progress, deadline, timings, start: str = "lvd"):
+def run_hand(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     """The hybrid for the ``anny-hand`` template (no parametric hand fit): LVD predicts the hand,
-    and NICP brings LVD's vertices onto the scan's surface.
-
-    start: "lvd": NICP starts from LVD's hand as its template, stiffest levels skipped;
-    "landmarks": NICP starts from the rest hand placed onto LVD's by a similarity, and LVD's
-    confident vertices steer it as soft landmarks. Returns the dict of ``api._nicp_pipeline``.
+    NICP takes LVD's hand as its template and brings it onto the scan's surface; NICP alone from the
+    rest hand runs too, and the better ``fit_score`` wins (NICP alone is the more exact on open
+    hands, LVD's start on curled ones). Returns the dict of ``api._nicp_pipeline``.
     """
-    from meshreg.align import umeyama
-    from meshreg.api import run_nicp
+    from meshreg.api import _nicp_pipeline, fit_score, run_nicp
     from meshreg.methods.lvd.infer import predict
 
     t = time.perf_counter()
@@ -148,16 +145,15 @@ def run_hand(tmpl, target, model, opts, lm, seed, progress, deadline, timings, s
     timings["lvd"] = time.perf_counter() - t
     deadline.check("LVD")
     t = time.perf_counter()
-    if start == "lvd":
-        begin = tmpl.with_vertices(v)
-        short = dataclasses.replace(opts, stiffness=tuple(opts.stiffness[HAND_SKIP_LEVELS:]) or opts.stiffness)
-        verts, c, match, history = run_nicp(begin, target, Similarity(1.0, np.eye(3), np.zeros(3)), short, lm, progress, deadline)
-    else:
-        begin = tmpl
-        sim = umeyama(tmpl.vertices, v, conf, with_scale=True)
-        keep = np.flatnonzero(conf > 0.5)[::4]
-        marks = (keep, v[keep]) if lm is None else (np.concatenate([lm[0], keep]), np.vstack([lm[1], v[keep]]))
-        verts, c, match, history = run_nicp(tmpl, target, sim, opts, marks, progress, deadline)
+    begin = tmpl.with_vertices(v)
+    short = dataclasses.replace(opts, stiffness=tuple(opts.stiffness[HAND_SKIP_LEVELS:]) or opts.stiffness)
+    verts, c, match, history = run_nicp(begin, target, Similarity(1.0, np.eye(3), np.zeros(3)), short, lm, progress, deadline)
     timings["nicp"] = time.perf_counter() - t
-    info = {"lvd": lvd_info, "hand_start": start}
+    info = {"lvd": lvd_info, "hybrid_scores": {"lvd": round(fit_score(verts, target.points), 5)}, "hybrid_choice": "lvd"}
+    alone = _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings, "fallback_")
+    info["hybrid_scores"]["nicp"] = round(fit_score(alone["result"][0], target.points), 5)
+    if info["hybrid_scores"]["nicp"] < info["hybrid_scores"]["lvd"]:
+        info["hybrid_choice"] = "nicp"
+        alone["align"] = {**alone["align"], **info}
+        return alone
     return {"template": begin, "result": (verts, c, match), "history": history, "align": info, "landmarks": lm}
