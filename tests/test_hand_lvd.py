@@ -55,3 +55,40 @@ def test_hand_model_trains_exports_and_loads(tmp_path):
     card = export_weights(tmp_path / "run" / "checkpoint.safetensors", tmp_path / "h.safetensors", {"name": "t"})
     model = load_model(str(tmp_path / "h.safetensors"))
     assert model.rest_enc.shape[0] == len(body.hand_subset("R")[0]) and card["train_config"]["kind"] == "hand"
+
+
+# ---------------------------------------------------------------- the shipped hand model
+
+def _hand_scan(seed, curl):
+    rng = np.random.default_rng(seed)
+    hand = hands.posed_hands(rng.uniform(0, 1, (1, 6)), hands.hand_pose(rng, curl))[0]
+    pts, nrm = hands.hand_scan(hand, rng, 10_000)
+    from meshreg.scan import Scan
+
+    return Scan(points=pts, normals=nrm), hand
+
+
+def test_shipped_hand_weights_reproduce_the_recorded_prediction():
+    from meshreg.methods.lvd.infer import SHIPPED, load_model, reference_prediction, template_rest
+    from meshreg.weights import load_card
+
+    card = load_card(SHIPPED["anny-hand"])
+    model = load_model(template="anny-hand")
+    assert model.rest_enc.shape[0] == 1602
+    np.testing.assert_allclose(reference_prediction(model, 16, template_rest("hand")), np.array(card["check"]["values"]), atol=2e-5)
+
+
+def test_register_a_curled_hand_with_the_default_hybrid():
+    """A curled hand (held-out seed): the default for anny-hand is the hybrid, which beats NICP alone
+    there (NICP alone assigns fingers wrongly on curled hands: see BENCHMARKS.md)."""
+    from meshreg import register
+
+    scan, gt = _hand_scan(9001, 0.7)
+    reg = register(scan, template="anny-hand")
+    assert reg.method == "hybrid" and reg.vertices.shape == (1602, 3)
+    pa = reg.info["prealign"]
+    assert pa["hybrid_scores"][pa["hybrid_choice"]] == min(pa["hybrid_scores"].values())
+    err = np.linalg.norm(reg.vertices - gt, axis=1).mean()
+    assert err < 0.015, err
+    lvd = register(scan, template="anny-hand", method="lvd")
+    assert lvd.method == "lvd" and np.linalg.norm(lvd.vertices - gt, axis=1).mean() < 0.03

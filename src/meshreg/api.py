@@ -30,7 +30,8 @@ def register(
     """Fit ``template`` to ``scan``; the result is in the scan's own units and frame.
 
     method: ``nicp``, ``lvd`` or ``hybrid`` (LVD, Anny's parametric fit, then NICP; see
-    :mod:`meshreg.methods.hybrid`); default hybrid for the Anny template and nicp for any other.
+    :mod:`meshreg.methods.hybrid`); default hybrid for the Anny templates (body and hand) and nicp
+    for any other.
     scan: a :class:`Scan` or a file path. template: ``"anny"``, a mesh path or a Template.
     landmarks: a JSON path, or (idx (L,), points (L, 3)) in the scan's units and frame.
     options: method options (:class:`~meshreg.methods.nicp.NicpOptions` for ``nicp``).
@@ -77,8 +78,8 @@ def _register(scan, template, method, landmarks, units, up, options, progress, s
     from meshreg.methods import nicp as nicp_mod
 
     opts = options or nicp_mod.NicpOptions()
-    if method is None:  # the default: learned + classical on Anny, classical on any other template
-        method = "hybrid" if tmpl.name == "anny" else "nicp"
+    if method is None:  # the default: learned + classical on Anny's body and hand, classical on any other template
+        method = "hybrid" if tmpl.name in ("anny", "anny-hand") else "nicp"
     if method == "nicp":
         fit = _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings)
         return _finish(scan, frame, fit["template"], target, *fit["result"], method, fit["history"], timings,
