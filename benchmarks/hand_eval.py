@@ -50,9 +50,8 @@ def main():
     from meshreg.methods.lvd import infer
     from meshreg.template import load_template
 
-    if args.weights:  # the API loads the shipped model by template name: point it elsewhere
-        model = infer.load_model(args.weights)
-        infer.load_model = lambda path=None, template="anny": model
+    if args.weights:  # the API loads the shipped model by template name: point that name elsewhere
+        infer.SHIPPED["anny-hand"] = infer.Path(args.weights)
     methods = args.methods.split(",")
     tmpl = load_template("anny-hand")
     for m in methods:

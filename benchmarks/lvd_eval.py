@@ -33,7 +33,7 @@ def main():
     from meshreg.methods.lvd import infer
 
     if args.weights:
-        infer.SHIPPED["anny"] = infer.WEIGHTS = infer.Path(args.weights)
+        infer.SHIPPED["anny"] = infer.Path(args.weights)
     tm = load_template("anny")
     rows = []
     register(body_case(1, SynthOptions(kind="points", n_points=20_000)).scan, method="nicp")  # warm-up
