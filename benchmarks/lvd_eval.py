@@ -28,6 +28,8 @@ def main():
     ap.add_argument("weights", nargs="?")
     ap.add_argument("--json")
     ap.add_argument("--methods", default="lvd")
+    ap.add_argument("--seed0", type=int, default=5000, help="first seed (5000: the held-out cases; dev runs use others)")
+    ap.add_argument("--only", help="comma-separated case names (default: all 12)")
     args = ap.parse_args()
     from meshreg.api import register
     from meshreg.methods.lvd import infer
@@ -38,6 +40,9 @@ def main():
     rows = []
     register(body_case(1, SynthOptions(kind="points", n_points=20_000)).scan, method="nicp")  # warm-up
     for name, opts, seed in CASES:
+        if args.only and name not in args.only.split(","):
+            continue
+        seed += args.seed0 - 5000
         case = body_case(seed, opts, name)
         row = {"case": name, "seed": seed}
         for method in args.methods.split(","):

@@ -134,3 +134,24 @@ def test_hand_template_registers_an_open_hand(anny):
     reg = register(scan, template=tm, method="nicp")
     assert reg.vertices.shape == gt.shape
     assert np.linalg.norm(reg.vertices - gt, axis=1).mean() * 1000 < 6.0  # measured 1.8 mm
+
+
+def test_coarse_template_does_not_depend_on_which_copy_asks_first():
+    """A registration in the same process must not change the next one: the working mesh (and
+    its embedding) is decimated from the original template, even when a shaped copy (the
+    shape prior's) asks for it first."""
+    import trimesh
+
+    from meshreg.template import Template
+
+    s = trimesh.creation.icosphere(subdivisions=3)
+    v, f = np.asarray(s.vertices, float), np.asarray(s.faces, np.int64)
+    fresh = Template(v, f).coarse(200)
+    base = Template(v, f)
+    shaped = base.with_vertices(v * [1.0, 1.6, 0.7] + np.random.default_rng(0).normal(0, 0.02, v.shape))
+    c = shaped.coarse(200)  # the copy asks first
+    assert base.coarse(200) is c
+    np.testing.assert_array_equal(c.vertices, fresh.vertices)
+    np.testing.assert_array_equal(c.faces, fresh.faces)
+    np.testing.assert_allclose(c.embed_bary, fresh.embed_bary)
+    np.testing.assert_allclose(c.vertices_for(shaped.vertices), fresh.vertices_for(shaped.vertices))

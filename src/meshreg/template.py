@@ -39,18 +39,26 @@ class Template:
         return float(np.ptp(self.vertices, axis=0).max())
 
     def with_vertices(self, vertices: np.ndarray) -> "Template":
-        """The same topology with new vertex positions (V, 3), sharing topology caches."""
+        """The same topology with new vertex positions (V, 3), sharing topology caches (built from
+        the original's vertices, so they do not depend on which copy asks first)."""
         new = Template(np.asarray(vertices, np.float64), self.faces, self.name, self.parts, self.part_names)
         new.__dict__["edges"] = self.edges
+        new.__dict__["_topology_vertices"] = self._topology_source().vertices
         for key in ("_coarse", "_solvers"):
             new.__dict__[key] = self.__dict__.setdefault(key, {})
         return new
 
+    def _topology_source(self) -> "Template":
+        """The template whose vertex positions shape the topology caches (the original of any copy)."""
+        base = self.__dict__.get("_topology_vertices")
+        return self if base is None else Template(base, self.faces, self.name)
+
     def coarse(self, n_vertices: int) -> "CoarseTemplate":
-        """A decimated working copy with at most ``n_vertices`` vertices, cached per size."""
+        """A decimated working copy with at most ``n_vertices`` vertices, cached per size; the same
+        for every copy made by :meth:`with_vertices` (decimated from the original's positions)."""
         cache = self.__dict__.setdefault("_coarse", {})
         if n_vertices not in cache:
-            cache[n_vertices] = CoarseTemplate.build(self, n_vertices)
+            cache[n_vertices] = CoarseTemplate.build(self._topology_source(), n_vertices)
         return cache[n_vertices]
 
 
