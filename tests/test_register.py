@@ -155,3 +155,19 @@ def test_coarse_template_does_not_depend_on_which_copy_asks_first():
     np.testing.assert_array_equal(c.faces, fresh.faces)
     np.testing.assert_allclose(c.embed_bary, fresh.embed_bary)
     np.testing.assert_allclose(c.vertices_for(shaped.vertices), fresh.vertices_for(shaped.vertices))
+
+
+def test_fit_quality_flags_a_body_that_misses_the_scan(anny):
+    """fit_quality on the Anny body: the scan's own body is not suspect; the same body turned
+    90 degrees about the vertical (a wrong pose) is; other templates get the score only."""
+    from meshreg.api import fit_quality
+    from meshreg.synth import SynthOptions, body_case
+
+    case = body_case(3, SynthOptions(kind="points", wideness=0.3, yaw_deg=0.0, noise_mm=3.0, n_points=20_000))
+    good = fit_quality(case.gt, case.scan.points, "anny")
+    assert not good["suspect"] and good["fit_score_mm"] < 12, good
+    c = case.gt.mean(0)
+    turned = (case.gt - c) @ np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]).T + c
+    bad = fit_quality(turned, case.scan.points, "anny")
+    assert bad["suspect"] and bad["fit_score_mm"] > 20, bad
+    assert "suspect" not in fit_quality(turned, case.scan.points, "mesh")

@@ -131,6 +131,19 @@ def _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings, pr
     return {"template": tmpl, "result": (verts_c, conf, match), "history": history, "align": align_info, "landmarks": lm}
 
 
+SUSPECT_FIT_MM = 20.0  # Anny body: fit_score above this explains the scan poorly (dev scans, 3 mm noise: good 8-11, failed 16-67)
+
+
+def fit_quality(vertices: np.ndarray, points: np.ndarray, template_name: str) -> dict:
+    """The report's ``fit_quality``: ``fit_score_mm`` (:func:`fit_score`, canonical mm) and, on the
+    Anny body template (the one it is calibrated for), ``suspect``: the fit explains the scan poorly."""
+    score = 1000.0 * fit_score(vertices, points)
+    out = {"fit_score_mm": round(score, 2)}
+    if template_name == "anny":
+        out["suspect"] = bool(score > SUSPECT_FIT_MM)
+    return out
+
+
 def fit_score(vertices: np.ndarray, points: np.ndarray) -> float:
     """How well a fit (V, 3) explains target points (N, 3): mean scan-to-fit distance plus the
     mean of the closest 80% fit-to-scan distances (unseen parts of a partial scan are ignored)."""
@@ -167,6 +180,7 @@ def _finish(scan, frame, tmpl, target, verts_c, conf, match, method, history, ti
             "scan_points": int(target.n_raw),
             "removed_points": target.removed,
             "landmarks": 0 if lm is None else int(len(lm[0])),
+            "fit_quality": fit_quality(verts_c, target.points, tmpl.name),
         },
     )
 

@@ -210,7 +210,16 @@ def cmd_register(args) -> int:
     if not args.quiet:
         print(f"registered {Path(args.scan).name} -> {args.out}: {len(reg.vertices)} vertices, "
               f"mean confidence {reg.confidence.mean():.2f}, {wall:.1f} s")
+    warn_if_suspect(reg)
     return 0
+
+
+def warn_if_suspect(reg) -> None:
+    """One line on stderr when the fit explains the scan poorly (``info['fit_quality']``)."""
+    q = reg.info.get("fit_quality", {})
+    if q.get("suspect"):
+        print(f"warning: the fit explains the scan poorly (fit score {q['fit_score_mm']:.0f} mm; good fits score 8-11 mm):"
+              " the pose is probably wrong in places; check the overlay (--png/--html)", file=sys.stderr)
 
 
 def _mesh_out(path):
