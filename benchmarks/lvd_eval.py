@@ -54,7 +54,7 @@ def main():
             if method == "hybrid":
                 a = reg.info["prealign"]
                 row[method].update({k: a.get(k) for k in ("hybrid_choice", "hybrid_scores", "anny_fit_scores", "anny_max_joint_deg",
-                                                          "hybrid_decision")})
+                                                          "scan_one_sidedness")})
                 row[method]["timings"] = {k: round(v, 3) for k, v in reg.timings.items()}
         rows.append(row)
         print(name, {m: round(row[m]["v2v_mean_mm"], 1) for m in args.methods.split(",")}, flush=True)

@@ -253,3 +253,27 @@ def test_cli_fit_refusals(anny, tmp_path, args, message):
     assert r.returncode == 2, (r.returncode, r.stderr)
     assert len(r.stderr.strip().splitlines()) == 1 and message in r.stderr, r.stderr
     assert set(tmp_path.iterdir()) == before
+
+
+def test_normal_compatible_matching_matches_brute_force(rng):
+    """anny_fit._compatible: the nearest point whose normal agrees, against a brute-force search
+    (within the k nearest; inf where none of them agrees)."""
+    from scipy.spatial import cKDTree
+
+    from meshreg.anny_fit import _compatible
+
+    pts = rng.normal(size=(400, 3))
+    nrm = rng.normal(size=(400, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    q = rng.normal(size=(50, 3))
+    qn = rng.normal(size=(50, 3))
+    qn /= np.linalg.norm(qn, axis=1, keepdims=True)
+    dist, idx = _compatible(cKDTree(pts), q, qn, nrm, k=8)
+    for i in range(len(q)):
+        d = np.linalg.norm(pts - q[i], axis=1)
+        near8 = np.argsort(d)[:8]
+        ok = [j for j in near8 if nrm[j] @ qn[i] > 0]
+        if ok:
+            assert idx[i] == ok[0] and np.isclose(dist[i], d[ok[0]])
+        else:
+            assert np.isinf(dist[i])

@@ -154,3 +154,17 @@ def test_register_default_is_hybrid_end_to_end():
     assert np.linalg.norm(reg.vertices - case.gt, axis=1).mean() < 0.012
     lvd = register(case.scan, method="lvd")
     assert lvd.method == "lvd" and np.isfinite(lvd.vertices).all()
+
+
+def test_one_sidedness_tells_single_view_scans_from_full_ones():
+    """The hybrid's partial-scan test: ~0 on a full scan, ~0.65 on a single view, at any density."""
+    from meshreg import prepare
+    from meshreg.methods.hybrid import PARTIAL_SIDEDNESS, one_sidedness
+    from meshreg.synth import SynthOptions, body_case
+
+    for kind, n in (("points", 5000), ("partial", 5000), ("points", 30_000), ("partial", 30_000)):
+        case = body_case(11, SynthOptions(kind=kind, wideness=0.3, yaw_deg=None, n_points=n))
+        frame = prepare.make_frame(case.scan, "auto", "z", expected_size_m=1.7)
+        target = prepare.prepare_target(case.scan, frame, remove_floor=True, rng=np.random.default_rng(0))
+        s = one_sidedness(target.normals)
+        assert (s > PARTIAL_SIDEDNESS + 0.2) if kind == "partial" else (s < PARTIAL_SIDEDNESS - 0.2), (kind, n, s)

@@ -48,6 +48,7 @@ class FitOptions:
     scan_corr_rounds: float = 3  # rounds over which the pull toward the correspondences fades out
     scan_shape_every: int = 1  # the phenotype moves in every n-th round (the others reuse its rest model)
     offset_smooth: float = 4.0
+    scan_normal_match: bool = False  # scan refinement: match only points whose normals agree (the hybrid: single views)
     linear_rest: bool = False  # linearised rest model while the phenotype moves: faster, mixed accuracy (BENCHMARKS)
 
     def as_dict(self) -> dict:
@@ -361,12 +362,16 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
 
     Each round matches scan points to their nearest body vertices (point to point) and body
     vertices to their nearest scan points within 5 cm (point to plane along the scan's
-    ``normals`` (N, 3) when given; unseen parts of a partial scan stay unmatched), then runs
+    ``normals`` (N, 3) when given; unseen parts of a partial scan stay unmatched; with
+    ``opts.scan_normal_match`` both matchings skip pairs whose normals disagree), then runs
     L-BFGS on pose, phenotype and placement. ``correspondences`` (V, 3) with ``weights`` (V,)
     (a registration's or LVD's) pull the body at first and fade out over ``scan_corr_rounds``.
     Measured on 6 held-out scans from an LVD start: 4 rounds point to point 19.8 mm after NICP,
     12 rounds point to plane 10.5 mm.
     """
+    from meshreg import geometry
+    from meshreg.body import faces as body_faces
+
     opts = opts or FitOptions()
     deadline = deadline or Deadline()
     prob = _Problem(params, opts)
@@ -380,21 +385,28 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     corr = None if correspondences is None else (torch.as_tensor(correspondences), torch.as_tensor(
         np.ones(len(correspondences)) if weights is None else weights))
     history = []
+    faces = body_faces()
     for r in range(opts.scan_rounds):
         deadline.check("the Anny fit (scan refinement)")
         with torch.no_grad():
             v = prob.body().numpy()
-        _, near_v = cKDTree(v).query(pts, workers=2)  # scan -> body
-        d_b, near_p = tree.query(v, workers=2)  # body -> scan
+        if n_t is None or not opts.scan_normal_match:
+            d_v, near_v = cKDTree(v).query(pts, workers=2)  # scan -> body
+            d_b, near_p = tree.query(v, workers=2)  # body -> scan
+        else:  # nearest among the k nearest whose normals agree (no front-to-back matches)
+            vn = geometry.vertex_normals(v, faces)
+            d_v, near_v = _compatible(cKDTree(v), pts, normals[pick], vn)
+            d_b, near_p = _compatible(tree, v, vn, normals[pick])
         ok = d_b < 0.05
-        nv, npt = torch.as_tensor(near_v), torch.as_tensor(near_p[ok])
+        seen = torch.as_tensor(np.flatnonzero(np.isfinite(d_v)))
+        nv, npt = torch.as_tensor(near_v[seen.numpy()]), torch.as_tensor(near_p[ok])
         ok_t = torch.as_tensor(np.flatnonzero(ok))
         sig = opts.sigma
 
         cw = opts.scan_corr_weight * max(0.0, 1.0 - r / max(1.0, opts.scan_corr_rounds))
 
         def loss(body):
-            e = _robust((body[nv] - p_t).square().sum(-1), sig).mean()
+            e = _robust((body[nv] - p_t[seen]).square().sum(-1), sig).mean() if len(nv) else body.sum() * 0.0
             if len(ok_t):
                 diff = body[ok_t] - p_t[npt]
                 r2 = diff.square().sum(-1) if n_t is None else (diff * n_t[npt]).sum(-1).square() + 0.1 * diff.square().sum(-1)
@@ -409,6 +421,18 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     out = prob.params()
     out.info["scan_refinement"] = history
     return out
+
+
+def _compatible(tree: cKDTree, query: np.ndarray, query_normals: np.ndarray, tree_normals: np.ndarray,
+                k: int = 8, min_cos: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """For each query point (Q, 3), its nearest tree point among the ``k`` nearest whose normal
+    agrees with its own (cosine > ``min_cos``); (distance (Q,), index (Q,)), inf where none does."""
+    d, idx = tree.query(query, k=k, workers=2)
+    agree = np.einsum("qkc,qc->qk", tree_normals[idx], query_normals) > min_cos
+    first = np.argmax(agree, axis=1)
+    rows = np.arange(len(query))
+    dist = np.where(agree[rows, first], d[rows, first], np.inf)
+    return dist, idx[rows, first]
 
 
 def fit_offsets(params: AnnyParams, target: np.ndarray, weights: np.ndarray | None = None, smooth: float = 4.0,

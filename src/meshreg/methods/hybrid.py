@@ -8,11 +8,13 @@
 2. Each prediction is explained by Anny's pose and phenotype (:mod:`meshreg.anny_fit`,
    confidence-weighted, robust): a body model cannot follow LVD's local errors.
 3. The better-explaining body (``fit_score`` on the scan) is refined on the scan's surface
-   (ICP rounds on the parametric body) and NICP, started from that posed body with its
+   (ICP rounds on the parametric body; on a single-view scan, :func:`one_sidedness`, only points
+   whose normals agree are matched) and NICP, started from that posed body with its
    stiffest levels skipped, brings it onto the surface.
 4. If even the best body explains the scan badly (``FALLBACK_SCORE``), or the fitted pose is
    close to rest (``MILD_POSE_DEG``: there NICP alone from the rest template needs no twist of
-   the limbs found and is often more exact), NICP alone runs too and the better fit wins.
+   the limbs found and is often more exact) on a full scan (``PARTIAL_SIDEDNESS``: on a single-view scan
+   ``fit_score`` cannot see NICP slide the unseen side), NICP alone runs too and the better fit wins.
 """
 from __future__ import annotations
 
@@ -28,7 +30,14 @@ SKIP_LEVELS = 2  # NICP stiffness levels skipped when starting from the fitted b
 FIT_ITERS = (10, 20, 30)
 MILD_POSE_DEG = 30.0  # fitted limb rotations all below this: NICP alone also runs, the better fit wins
 GOOD_FIT = 0.03  # metres: a fit_score of LVD's explained body below this needs no turned view
+PARTIAL_SIDEDNESS = 0.3  # one_sidedness above this: a single-view scan (the near-rest NICP-alone rival does not run)
 VIEWS = ((0.0,), (180.0,), (180.0, 90.0, 270.0))  # degrees about the vertical, tried in turn while the fit is poor
+
+
+def one_sidedness(normals: np.ndarray) -> float:
+    """How one-sided a scan is: the horizontal length of its mean unit normal (N, 3). About 0.01 on
+    a full (closed) scan, 0.6-0.7 on a single-view one, whatever the point density."""
+    return float(np.linalg.norm(np.asarray(normals, np.float64).mean(axis=0)[:2]))
 
 
 def turned(points: np.ndarray, degrees: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -63,7 +72,10 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     from meshreg import anny_fit
     from meshreg.api import _nicp_pipeline, fit_score, run_nicp
 
-    fo = anny_fit.FitOptions(iters=FIT_ITERS)
+    sided = one_sidedness(target.normals)
+    partial = sided > PARTIAL_SIDEDNESS
+    # on a single-view scan the refinement matches only points whose normals agree (no front-to-back matches)
+    fo = anny_fit.FitOptions(iters=FIT_ITERS, scan_normal_match=partial)
     fits, predictions = {}, {}  # by view (degrees): [score, params, vertices, confidence, refined], LVD's output
 
     def try_views(views):
@@ -115,9 +127,11 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     info["hybrid_choice"] = "anny"
     bent = max_limb_deg(params)
     info["anny_max_joint_deg"] = round(bent, 1)
-    # NICP alone from the rest template: competitive near the rest pose (no limb twist to find)
-    # and a last resort when the learned start looks wrong
-    if body_score > FALLBACK_SCORE or bent < MILD_POSE_DEG:
+    info["scan_one_sidedness"] = round(sided, 3)
+    # NICP alone from the rest template: competitive near the rest pose (no limb twist to find) on
+    # a full scan (on a partial one its fit_score cannot see the unseen side slide), and a last
+    # resort when the learned start looks wrong
+    if body_score > FALLBACK_SCORE or (bent < MILD_POSE_DEG and not partial):
         alone = _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings, "fallback_")
         s_alone = fit_score(alone["result"][0], target.points)
         info["hybrid_scores"]["nicp"] = round(s_alone, 5)
