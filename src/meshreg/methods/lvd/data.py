@@ -18,10 +18,10 @@ from meshreg.methods.lvd.model import LvdConfig, distance_grid, normalise
 class BodyPool:
     """Posed Anny bodies (P, V, 3) float32, metres; ``refresh`` replaces a share of them."""
 
-    def __init__(self, size: int, rng: np.random.Generator, batch: int = 16):
+    def __init__(self, size: int, rng: np.random.Generator, batch: int = 16, partial_share: float = 0.3):
         from meshreg import body
 
-        self.rng, self.batch = rng, batch
+        self.rng, self.batch, self.partial_share = rng, batch, partial_share
         self.faces = body.faces()
         self.bodies = np.concatenate([self._draw() for _ in range(int(np.ceil(size / batch)))])[:size]
 
@@ -41,7 +41,7 @@ class BodyPool:
 
     def scan(self, verts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """A training scan (N, 3) of one posed body (V, 3)."""
-        return scan_points(verts, self.faces, rng)
+        return scan_points(verts, self.faces, rng, partial_share=self.partial_share)
 
 
 class HandPool(BodyPool):

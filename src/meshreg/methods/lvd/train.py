@@ -36,6 +36,7 @@ class TrainConfig:
     model: dict = dataclasses.field(default_factory=dict)  # LvdConfig (or ImageLvdConfig) overrides
     kind: str = "scan"  # "scan": LVD on body scans; "hand": on hand scans (anny-hand); "image": single-image LVD (issue 9)
     init: str = ""  # warm start from these weights (.safetensors); new input channels start at zero
+    partial_share: float = 0.3  # scan kind: share of single-view (partial) training scans
 
     @classmethod
     def from_file(cls, path) -> "TrainConfig":
@@ -113,7 +114,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
         meta["train_config"] = dataclasses.asdict(cfg)
         rng.bit_generator.state = meta["rng_state"]
         torch.set_rng_state(torch.tensor(meta["torch_rng_state"], dtype=torch.uint8))
-    pool = (HandPool if cfg.kind == "hand" else BodyPool)(cfg.pool, rng)
+    pool = HandPool(cfg.pool, rng) if cfg.kind == "hand" else BodyPool(cfg.pool, rng, partial_share=cfg.partial_share)
     bar = None
     if progress:
         from tqdm import tqdm
