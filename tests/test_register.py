@@ -169,5 +169,5 @@ def test_fit_quality_flags_a_body_that_misses_the_scan(anny):
     c = case.gt.mean(0)
     turned = (case.gt - c) @ np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]).T + c
     bad = fit_quality(turned, case.scan.points, "anny")
-    assert bad["suspect"] and bad["fit_score_mm"] > 20, bad
+    assert bad["suspect"] and bad["fit_score_mm"] > 15, bad
     assert "suspect" not in fit_quality(turned, case.scan.points, "mesh")

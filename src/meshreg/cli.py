@@ -218,7 +218,7 @@ def warn_if_suspect(reg) -> None:
     """One line on stderr when the fit explains the scan poorly (``info['fit_quality']``)."""
     q = reg.info.get("fit_quality", {})
     if q.get("suspect"):
-        print(f"warning: the fit explains the scan poorly (fit score {q['fit_score_mm']:.0f} mm; good fits score 8-11 mm):"
+        print(f"warning: the fit explains the scan poorly (fit score {q['fit_score_mm']:.0f} mm; good fits score 6-13 mm):"
               " the pose is probably wrong in places; check the overlay (--png/--html)", file=sys.stderr)
 
 
