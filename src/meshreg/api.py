@@ -131,7 +131,7 @@ def _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings, pr
     return {"template": tmpl, "result": (verts_c, conf, match), "history": history, "align": align_info, "landmarks": lm}
 
 
-SUSPECT_FIT_MM = 15.0  # Anny body: fit_score above this explains the scan poorly (3 mm noise: fits within 13 mm V2V scored 6-13, 40-460 mm off 17-56)
+SUSPECT_FIT_MM = 15.0  # Anny body: fit_score above this explains the scan poorly (3 mm noise: fits within 13 mm V2V scored 6-13, 40-460 mm off 16-56)
 
 
 def fit_quality(vertices: np.ndarray, points: np.ndarray, template_name: str) -> dict:
