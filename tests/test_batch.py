@@ -44,7 +44,7 @@ def test_batch_registers_records_failures_and_resumes(anny, tmp_path):
     rows = {r["scan"]: r for r in csv.DictReader(open(out / "summary.csv"))}
     assert set(rows) == {"body0.ply", "body1.ply", "broken.ply"}
     assert rows["broken.ply"]["status"] == "failed" and rows["broken.ply"]["error"]
-    assert rows["body0.ply"]["status"] == "ok"
+    assert rows["body0.ply"]["status"] == "ok" and 0 < float(rows["body0.ply"]["fit_score_mm"]) < 15
     assert not (out / "broken.ply").exists()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["failed"] == 1 and summary["attempted_now"] == 3
