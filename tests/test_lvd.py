@@ -168,3 +168,19 @@ def test_one_sidedness_tells_single_view_scans_from_full_ones():
         target = prepare.prepare_target(case.scan, frame, remove_floor=True, rng=np.random.default_rng(0))
         s = one_sidedness(target.normals)
         assert (s > PARTIAL_SIDEDNESS + 0.2) if kind == "partial" else (s < PARTIAL_SIDEDNESS - 0.2), (kind, n, s)
+
+
+def test_single_view_rest_pose_keeps_nicp_alone_when_it_barely_moved():
+    """On a single view the near-rest NICP-alone rival wins only where it barely moved the template
+    (the body stands at rest): the quick bench's rest-pose front view (NICP alone 6.5 mm, the Anny
+    path 16.7) picks NICP alone."""
+    from meshreg import register
+    from meshreg.methods import hybrid
+    from meshreg.synth import SynthOptions, body_case
+
+    case = body_case(1051, SynthOptions(kind="partial", n_points=40_000))
+    reg = register(case.scan)
+    pa = reg.info["prealign"]
+    assert pa["scan_one_sidedness"] > hybrid.PARTIAL_SIDEDNESS
+    assert pa["hybrid_choice"] == "nicp" and pa["nicp_mean_move_m"] < hybrid.SINGLE_VIEW_MAX_MOVE, pa
+    assert np.linalg.norm(reg.vertices - case.gt, axis=1).mean() < 0.01

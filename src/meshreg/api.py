@@ -128,6 +128,7 @@ def _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings, pr
     t = time.perf_counter()
     verts_c, conf, match, history = run_nicp(tmpl, target, sim, opts, lm, progress, deadline)
     timings[prefix + "nicp"] = time.perf_counter() - t
+    align_info["nicp_mean_move_m"] = round(float(np.linalg.norm(verts_c - sim.apply(tmpl.vertices), axis=1).mean()), 4)
     return {"template": tmpl, "result": (verts_c, conf, match), "history": history, "align": align_info, "landmarks": lm}
 
 

@@ -13,8 +13,10 @@
    stiffest levels skipped, brings it onto the surface.
 4. If even the best body explains the scan badly (``FALLBACK_SCORE``), or the fitted pose is
    close to rest (``MILD_POSE_DEG``: there NICP alone from the rest template needs no twist of
-   the limbs found and is often more exact) on a full scan (``PARTIAL_SIDEDNESS``: on a single-view scan
-   ``fit_score`` cannot see NICP slide the unseen side), NICP alone runs too and the better fit wins.
+   the limbs found and is often more exact), NICP alone runs too and the better fit wins. On a
+   single-view scan ``fit_score`` cannot see NICP slide the unseen side, so there NICP alone wins
+   only where it barely moved the template (``SINGLE_VIEW_MAX_MOVE``: the body stands near rest)
+   and explains the scan about as well.
 """
 from __future__ import annotations
 
@@ -30,7 +32,9 @@ SKIP_LEVELS = 2  # NICP stiffness levels skipped when starting from the fitted b
 FIT_ITERS = (10, 20, 30)
 MILD_POSE_DEG = 30.0  # fitted limb rotations all below this: NICP alone also runs, the better fit wins
 GOOD_FIT = 0.03  # metres: a fit_score of LVD's explained body below this needs no turned view
-PARTIAL_SIDEDNESS = 0.3  # one_sidedness above this: a single-view scan (the near-rest NICP-alone rival does not run)
+PARTIAL_SIDEDNESS = 0.3  # one_sidedness above this: a single-view scan
+SINGLE_VIEW_MAX_MOVE = 0.025  # metres: on a single view, NICP alone wins only if it moved the template less than this
+SINGLE_VIEW_SCORE_SLACK = 1.1  # ... and its fit_score is at most 10% above the Anny path's
 VIEWS = ((0.0,), (180.0,), (180.0, 90.0, 270.0))  # degrees about the vertical, tried in turn while the fit is poor
 
 
@@ -128,14 +132,17 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     bent = max_limb_deg(params)
     info["anny_max_joint_deg"] = round(bent, 1)
     info["scan_one_sidedness"] = round(sided, 3)
-    # NICP alone from the rest template: competitive near the rest pose (no limb twist to find) on
-    # a full scan (on a partial one its fit_score cannot see the unseen side slide), and a last
-    # resort when the learned start looks wrong
-    if body_score > FALLBACK_SCORE or (bent < MILD_POSE_DEG and not partial):
+    # NICP alone from the rest template: competitive near the rest pose (no limb twist to find)
+    # and a last resort when the learned start looks wrong
+    if body_score > FALLBACK_SCORE or bent < MILD_POSE_DEG:
         alone = _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings, "fallback_")
         s_alone = fit_score(alone["result"][0], target.points)
         info["hybrid_scores"]["nicp"] = round(s_alone, 5)
-        if s_alone < score:
+        if partial:  # fit_score cannot see the unseen side slide: NICP alone only where it barely moved
+            wins = alone["align"]["nicp_mean_move_m"] < SINGLE_VIEW_MAX_MOVE and s_alone < SINGLE_VIEW_SCORE_SLACK * score
+        else:
+            wins = s_alone < score
+        if wins:
             info["hybrid_choice"] = "nicp"
             alone["align"] = {**alone["align"], **info}
             return alone
