@@ -48,6 +48,34 @@ def test_forward_is_anny(anny, dtype):
     assert np.abs(out - ref).max() < (1e-4 if dtype == torch.float32 else 1e-9)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_forward_on_a_vertex_subset_is_the_full_bodys_rows(anny, dtype):
+    """forward(..., vertices=idx) gives the full body's rows idx, and the same gradients, with the
+    rest model precomputed or not (the fit's losses see a subset to save time)."""
+    from meshreg.anny_fit import fit_vertices
+    from meshreg.anny_params import forward, rest_model
+
+    truth, _ = _truth(2, 0.8)
+    idx = fit_vertices(3000)
+    assert len(idx) == 3000 and np.all(np.diff(idx) > 0) and fit_vertices(0) is None and fit_vertices(10**6) is None
+    grads = []
+    for vertices in (None, idx, "rest"):
+        ph, pose, rot, tr = truth.tensors(with_offsets=False)[:4]
+        ph, pose = ph.to(dtype).clone().requires_grad_(), pose.to(dtype).clone().requires_grad_()
+        if isinstance(vertices, str):
+            out = forward(ph, pose, rot.to(dtype), tr.to(dtype), rest=rest_model(ph.detach(), idx), vertices=idx)[0]
+        else:
+            out = forward(ph, pose, rot.to(dtype), tr.to(dtype), vertices=vertices)[0]
+            out = out if vertices is not None else out[idx]
+        out.square().sum().backward()
+        grads.append((out.detach(), None if ph.grad is None else ph.grad, pose.grad))
+    tol = 1e-5 if dtype == torch.float32 else 1e-10
+    for out, g_ph, g_pose in grads[1:]:
+        assert (out - grads[0][0]).abs().max() < tol
+        assert (g_pose - grads[0][2]).abs().max() < tol * 10
+    assert (grads[1][1] - grads[0][1]).abs().max() < tol * 10
+
+
 def test_linear_rest_model_matches_anny_near_its_phenotype(anny):
     """The linearised rest model is Anny's at its phenotype, close nearby, and differentiable;
     at the top of the phenotype range it differentiates backwards."""

@@ -184,3 +184,42 @@ def test_single_view_rest_pose_keeps_nicp_alone_when_it_barely_moved():
     assert pa["scan_one_sidedness"] > hybrid.PARTIAL_SIDEDNESS
     assert pa["hybrid_choice"] == "nicp" and pa["nicp_mean_move_m"] < hybrid.SINGLE_VIEW_MAX_MOVE, pa
     assert np.linalg.norm(reg.vertices - case.gt, axis=1).mean() < 0.01
+
+
+def test_mirror_vertices_is_the_left_right_symmetry():
+    """Each vertex's mirror across x = 0 is a vertex (to 1 mm), and mirroring twice is the identity."""
+    from meshreg import body
+
+    m, rest = body.mirror_vertices(), body.rest_vertices()
+    assert np.abs(rest[m] * [-1, 1, 1] - rest).max() < 1e-3
+    assert (m[m] == np.arange(len(m))).mean() > 0.99
+
+
+def test_swap_limbs_uncrosses_crossed_legs():
+    """A body fitted with its legs crossed (each leg on the other's place, as LVD does on some wide
+    poses) is uncrossed by the leg swap: the swapped body explains the scan better and is nearer
+    the truth."""
+    from types import SimpleNamespace
+
+    from meshreg import anny_fit, body, geometry
+    from meshreg.anny_params import AnnyParams
+    from meshreg.api import fit_score
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+
+    p = AnnyParams.neutral()  # legs apart: one lifted forward, one out to the side
+    labels = body.bone_labels()
+    p.pose[labels.index("upperleg01.L")] = [-0.8, 0.0, 0.0]
+    p.pose[labels.index("upperleg01.R")] = [0.0, 0.5, 0.0]
+    truth = p.vertices(canonical=True)
+    legs = np.isin(body.vertex_parts(), [body.PART_NAMES.index("legs"), body.PART_NAMES.index("feet")])
+    crossed_target = truth.copy()
+    crossed_target[legs] = truth[body.mirror_vertices()[legs]]
+    opts = anny_fit.FitOptions(iters=(10, 20, 30))
+    crossed = anny_fit.fit_correspondences(crossed_target, None, opts)
+    scan = SimpleNamespace(points=truth[::3], normals=geometry.vertex_normals(truth, body.faces())[::3])
+    s_crossed = fit_score(crossed.vertices(canonical=True), scan.points)
+    score, fixed, name = hybrid.swap_limbs(crossed, scan, opts, Deadline())
+    err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1)[legs].mean()
+    assert name == "legs" and score < 0.7 * s_crossed, (name, score, s_crossed)
+    assert err(fixed) < 0.3 * err(crossed), (err(fixed), err(crossed), score, s_crossed)

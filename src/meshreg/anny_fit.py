@@ -50,6 +50,7 @@ class FitOptions:
     offset_smooth: float = 4.0
     scan_normal_match: bool = False  # scan refinement: match only points whose normals agree (the hybrid: single views)
     linear_rest: bool = False  # linearised rest model while the phenotype moves: faster, mixed accuracy (BENCHMARKS)
+    vertex_subset: int = 0  # > 0: the losses see this many vertices (a fixed random subset), not all: faster
 
     def as_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
@@ -84,14 +85,16 @@ def limit_arrays():
 class _Problem:
     """The parameters being optimised and the prior terms; ``body()`` gives (V, 3) vertices."""
 
-    def __init__(self, params: AnnyParams, opts: FitOptions):
+    def __init__(self, params: AnnyParams, opts: FitOptions, vertices: np.ndarray | None = None):
         self.opts = opts
+        self.sub = vertices  # (K,) the vertex indices body() computes, None: all
         t = lambda a: torch.as_tensor(np.asarray(a, np.float64))
         self.u = t(np.arcsin(np.clip(2 * params.phenotype - 1, -1, 1))).requires_grad_()
         self.pose = t(params.pose).clone().requires_grad_()
         self.rot = t(params.rotation).clone().requires_grad_()
         self.trans = t(params.translation).clone().requires_grad_()
-        self.offsets = None if params.offsets is None else t(params.offsets)
+        self.full_offsets = None if params.offsets is None else np.array(params.offsets, np.float64)  # held, not fitted
+        self.offsets = None if params.offsets is None else t(params.offsets if vertices is None else params.offsets[vertices])
         lo, hi = limit_arrays()
         self.lo, self.hi = t(np.where(np.isfinite(lo), lo, -1e9)), t(np.where(np.isfinite(hi), hi, 1e9))
         groups = bone_groups()
@@ -104,8 +107,9 @@ class _Problem:
         return 0.5 + 0.5 * torch.sin(self.u)
 
     def body(self, rest=None):
+        """(V, 3) the posed body, or (K, 3) its subset's vertices."""
         off = None if self.offsets is None else self.offsets[None]
-        return forward(self.phenotype()[None], self.pose[None], self.rot[None], self.trans[None], off, rest)[0]
+        return forward(self.phenotype()[None], self.pose[None], self.rot[None], self.trans[None], off, rest, self.sub)[0]
 
     def prior(self):
         o = self.opts
@@ -119,8 +123,7 @@ class _Problem:
         pose = self.pose.detach().numpy().copy()
         pose[0] = 0.0
         return AnnyParams(self.phenotype().detach().numpy().copy(), pose, self.rot.detach().numpy().copy(),
-                          self.trans.detach().numpy().copy(), None if self.offsets is None else self.offsets.numpy().copy(),
-                          self.frame, {**self.info, **(info or {})})
+                          self.trans.detach().numpy().copy(), self.full_offsets, self.frame, {**self.info, **(info or {})})
 
     def run(self, loss_fn, variables, bones, iters):
         """L-BFGS on ``variables`` (names), the pose restricted to ``bones`` (indices); returns the last loss."""
@@ -133,11 +136,14 @@ class _Problem:
             from meshreg.anny_params import rest_model
 
             with torch.no_grad():
-                rest = rest_model(self.phenotype()[None])
+                rest = rest_model(self.phenotype()[None], self.sub)
         elif self.opts.linear_rest:  # it moves: a linearisation at the start (the reported body is exact)
             from meshreg.anny_params import linear_rest_model
 
             linear = linear_rest_model(self.phenotype()[None])
+            if self.sub is not None:
+                full, sub = linear, torch.as_tensor(self.sub)
+                linear = lambda ph: (lambda r: {**r, "rest_vertices": r["rest_vertices"][:, sub]})(full(ph))
         opt = torch.optim.LBFGS(tensors, lr=1.0, max_iter=iters, history_size=20, line_search_fn="strong_wolfe",
                                 tolerance_grad=1e-10, tolerance_change=1e-13)
         last = [np.inf]
@@ -262,12 +268,15 @@ def _bone_weights() -> np.ndarray:
 
 
 def phenotype_gauss_newton(params: AnnyParams, target: np.ndarray, weights: np.ndarray, opts: FitOptions,
-                           iters: int = 6, h: float = 0.02, max_step: float = 0.2) -> np.ndarray:
+                           iters: int = 6, h: float = 0.02, max_step: float = 0.2, vertices: np.ndarray | None = None) -> np.ndarray:
     """(6,) phenotype by damped Gauss-Newton with a finite-difference Jacobian (one batched Anny
     call per iteration), pose and placement fixed, Cauchy (IRLS) weights; the best iterate is
-    kept. Anny blends phenotypes piecewise linearly, which a smooth quasi-Newton handles badly."""
+    kept. Anny blends phenotypes piecewise linearly, which a smooth quasi-Newton handles badly.
+    ``vertices``: indices (K,) of the only vertices compared (target and weights stay (V, ...))."""
     from meshreg.anny_params import forward
 
+    if vertices is not None:
+        target, weights = target[vertices], weights[vertices]
     ph = params.phenotype.copy()
     _, pose, rot, tr, _ = params.tensors(with_offsets=False)
     best = None
@@ -275,7 +284,8 @@ def phenotype_gauss_newton(params: AnnyParams, target: np.ndarray, weights: np.n
         step = np.where(ph + h <= 1.0, h, -h)
         batch = np.vstack([ph, ph + np.diag(step)])
         with torch.no_grad():
-            v = forward(torch.as_tensor(batch), pose.expand(7, -1, -1), rot.expand(7, -1), tr.expand(7, -1)).numpy()
+            v = forward(torch.as_tensor(batch), pose.expand(7, -1, -1), rot.expand(7, -1), tr.expand(7, -1),
+                        vertices=vertices).numpy()
         r = target - v[0]  # (V, 3)
         d2 = np.square(r).sum(1)
         score = float((weights * np.log1p(d2 / opts.sigma**2)).sum())
@@ -289,6 +299,16 @@ def phenotype_gauss_newton(params: AnnyParams, target: np.ndarray, weights: np.n
         delta = np.linalg.solve(a.T @ a + lam * np.eye(6), a.T @ b - opts.phenotype_prior * irls.sum() * (ph - 0.5))
         ph = np.clip(ph + np.clip(delta, -max_step, max_step), 0.0, 1.0)
     return best[1]
+
+
+@functools.lru_cache(maxsize=4)
+def fit_vertices(count: int) -> np.ndarray | None:
+    """(count,) sorted vertex indices the fit's losses see (a fixed random subset, so each loss
+    keeps its expected value), or None (all) for ``count`` 0 or at least the vertex count."""
+    from meshreg import body
+
+    n = body.rest_vertices().shape[0]
+    return None if count <= 0 or count >= n else np.sort(np.random.default_rng(0).choice(n, int(count), replace=False))
 
 
 @functools.lru_cache(maxsize=1)
@@ -319,9 +339,9 @@ def fit_correspondences(target: np.ndarray, weights: np.ndarray | None = None, o
     w = np.where(np.isfinite(target).all(1), w, 0.0)
     target = np.where(np.isfinite(target), target, 0.0)
     params = init or initial_params(target, w, frame)
-    prob = _Problem(params, opts)
-    tgt, wt = torch.as_tensor(target), torch.as_tensor(w)
-    core = torch.as_tensor(np.isin(body.vertex_parts(), (0, 1)).astype(np.float64)) * wt
+    sub = fit_vertices(opts.vertex_subset)
+    prob = _Problem(params, opts, sub)
+    tgt, wt = torch.as_tensor(target if sub is None else target[sub]), torch.as_tensor(w if sub is None else w[sub])
 
     def loss_on(weight):
         total = weight.sum().clamp_min(1e-9)
@@ -341,18 +361,19 @@ def fit_correspondences(target: np.ndarray, weights: np.ndarray | None = None, o
             deadline.check("the Anny fit (global)")
             log(f"global {k}", prob.run(loss_on(wt), ["rot", "trans"], None, opts.iters[0]))
             with torch.no_grad():
-                prob.u.copy_(torch.as_tensor(np.arcsin(2 * phenotype_gauss_newton(prob.params(), target, w, opts) - 1)))
+                prob.u.copy_(torch.as_tensor(np.arcsin(2 * phenotype_gauss_newton(prob.params(), target, w, opts, vertices=sub) - 1)))
             with torch.no_grad():
                 prob.pose.copy_(torch.as_tensor(procrustes_pose(prob.params(), target, w)))
     deadline.check("the Anny fit (limbs)")
     log("limbs", prob.run(loss_on(wt), ["u", "rot", "trans", "pose"], bone_groups()["limbs"], opts.iters[1]))
     deadline.check("the Anny fit (everything)")
     log("everything", prob.run(loss_on(wt), ["u", "rot", "trans", "pose"], everything, opts.iters[2]))
-    with torch.no_grad():
-        d = (prob.body() - tgt).norm(dim=-1).numpy()
+    out = prob.params()
+    d = np.linalg.norm(out.vertices(canonical=True) - target, axis=1)
     info = {"stages": history, "mean_distance_m": float((d * w).sum() / max(w.sum(), 1e-9)),
             "median_distance_m": float(np.median(d[w > 0.05])) if (w > 0.05).any() else float("nan")}
-    return prob.params({"fit": info})
+    out.info["fit"] = info
+    return out
 
 
 def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.ndarray | None = None,
@@ -374,7 +395,8 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
 
     opts = opts or FitOptions()
     deadline = deadline or Deadline()
-    prob = _Problem(params, opts)
+    sub = fit_vertices(opts.vertex_subset)
+    prob = _Problem(params, opts, sub)
     rng = np.random.default_rng(0)
     pick = rng.choice(len(points), min(len(points), 8000), replace=False)
     pts = points[pick]
@@ -384,6 +406,8 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     everything = np.arange(1, prob.pose.shape[0])
     corr = None if correspondences is None else (torch.as_tensor(correspondences), torch.as_tensor(
         np.ones(len(correspondences)) if weights is None else weights))
+    if corr is not None and sub is not None:
+        corr = (corr[0][sub], corr[1][sub])
     history = []
     faces = body_faces()
     for r in range(opts.scan_rounds):
@@ -394,7 +418,8 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
             d_v, near_v = cKDTree(v).query(pts, workers=2)  # scan -> body
             d_b, near_p = tree.query(v, workers=2)  # body -> scan
         else:  # nearest among the k nearest whose normals agree (no front-to-back matches)
-            vn = geometry.vertex_normals(v, faces)
+            vn = geometry.vertex_normals(v if sub is None else prob.params().vertices(canonical=True), faces)
+            vn = vn if sub is None else vn[sub]
             d_v, near_v = _compatible(cKDTree(v), pts, normals[pick], vn)
             d_b, near_p = _compatible(tree, v, vn, normals[pick])
         ok = d_b < 0.05

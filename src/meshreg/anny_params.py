@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 
 import numpy as np
@@ -203,13 +204,33 @@ def named_pose(name: str, phenotype=None) -> np.ndarray:
     return pose
 
 
-def rest_model(phenotype) -> dict:
-    """Anny's rest model for phenotypes (B, 6): rest_vertices (B, V, 3), rest_bone_poses (B, J, 4, 4), ..."""
+def rest_model(phenotype, vertices: np.ndarray | None = None) -> dict:
+    """Anny's rest model for phenotypes (B, 6): rest_vertices (B, V, 3), rest_bone_poses (B, J, 4, 4), ...
+
+    ``vertices``: indices (K,) of the vertices wanted; rest_vertices is then (B, K, 3), computed
+    on those alone (the blendshapes are most of the rest model's cost), the bones exactly as Anny's.
+    """
     from meshreg import body
 
     m = body.anny_model()
     _, ph, lc, fa = m.get_tensor_inputs(None, phenotype.to(m.dtype), None, None)
-    return m.get_rest_model(m._get_phenotype_blendshape_coefficients(ph, lc, fa))
+    coeffs = m._get_phenotype_blendshape_coefficients(ph, lc, fa)
+    if vertices is None or m.bone_orientation != "cached" or m.rest_orientation_refiner is not None:
+        out = m.get_rest_model(coeffs)
+        if vertices is not None:
+            out = {**out, "rest_vertices": out["rest_vertices"][:, torch.as_tensor(vertices)]}
+        return out
+    import roma
+
+    sub = _subset(np.asarray(vertices, np.int64).tobytes())  # Anny's "cached" bone orientation (0.6.2), for a subset
+    rest_v = sub["template"][None] + torch.einsum("cpd,bc->bpd", sub["blendshapes"], coeffs)
+    heads = m.template_bone_heads[None] + torch.einsum("cpd,bc->bpd", m.bone_heads_blendshapes, coeffs)
+    orient = roma.special_procrustes(m.bone_template_orientation_matrices[None] +
+                                     torch.einsum("ba,akij->bkij", coeffs, m.bone_orientation_blendshapes))
+    poses = roma.Rigid(linear=orient, translation=heads).to_homogeneous()
+    if m.root_identity_orientation:
+        poses[:, 0, :3, :3] = torch.eye(3, dtype=poses.dtype)
+    return {"rest_vertices": rest_v, "rest_bone_heads": heads, "rest_bone_poses": poses}
 
 
 def linear_rest_model(phenotype0: torch.Tensor, h: float = 1e-4):
@@ -233,18 +254,20 @@ def linear_rest_model(phenotype0: torch.Tensor, h: float = 1e-4):
     return rest
 
 
-def forward(phenotype, pose, rotation, translation, offsets=None, rest: dict | None = None) -> torch.Tensor:
+def forward(phenotype, pose, rotation, translation, offsets=None, rest: dict | None = None,
+            vertices: np.ndarray | None = None) -> torch.Tensor:
     """Differentiable Anny+D: (B, 6), (B, J, 3), (B, 3), (B, 3), (B, V, 3) or None -> (B, V, 3) metres.
 
     The root's rotation vector in ``pose`` is ignored (the placement is rotation/translation).
-    ``rest``: :func:`rest_model` of ``phenotype``, precomputed (it is 40% of the cost) when the
-    phenotype is held fixed.
+    ``rest``: :func:`rest_model` of ``phenotype`` (and of the same ``vertices``), precomputed (it
+    is 40% of the cost) when the phenotype is held fixed. ``vertices``: indices (K,) to compute
+    alone (offsets (B, K, 3) then); returns (B, K, 3), the same as the full body's rows.
     """
     from meshreg import body
 
     m = body.anny_model()
     b = pose.shape[0]
-    rest = rest_model(phenotype) if rest is None else rest
+    rest = rest_model(phenotype, vertices) if rest is None else rest
     rest_v = rest["rest_vertices"].expand(b, -1, -1)
     if offsets is not None:
         rest_v = rest_v + offsets.to(m.dtype)
@@ -252,9 +275,32 @@ def forward(phenotype, pose, rotation, translation, offsets=None, rest: dict | N
     quiet = body._quiet() if not _WARM else contextlib.nullcontext()  # warp prints on its first call
     with quiet:
         transforms, _ = m.get_bone_transforms(mats, rest["rest_bone_poses"])
-        out = m.get_skinned_vertices(rest_v, transforms)
+        if vertices is None:
+            out = m.get_skinned_vertices(rest_v, transforms)
+        else:
+            from anny.skinning import skinning
+
+            sub = _subset(np.asarray(vertices, np.int64).tobytes())
+            if m._skinning_method is skinning.dense_linear_blend_skinning:
+                out = skinning.dense_linear_blend_skinning(rest_v, sub["dense_weights"], transforms)
+            else:
+                out = m._skinning_method(rest_v, bone_weights=sub["weights"], bone_indices=sub["indices"], bone_transforms=transforms)
     if not _WARM:
         _WARM.append(True)
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _subset(key: bytes) -> dict:
+    """Anny's per-vertex data restricted to the vertex indices packed in ``key`` (int64 bytes), cached."""
+    from meshreg import body
+
+    m = body.anny_model()
+    idx = torch.as_tensor(np.frombuffer(key, np.int64).copy())
+    out = {"template": m.template_vertices[idx].contiguous(), "blendshapes": m.blendshapes[:, idx].contiguous(),
+           "weights": m.vertex_bone_weights[idx][None].contiguous(), "indices": m.vertex_bone_indices[idx][None].contiguous()}
+    if getattr(m, "dense_vertex_bone_weights", None) is not None:
+        out["dense_weights"] = m.dense_vertex_bone_weights[idx].contiguous()
     return out
 
 

@@ -119,6 +119,16 @@ def vertex_parts() -> np.ndarray:
     return table[dominant]
 
 
+@functools.lru_cache(maxsize=1)
+def mirror_vertices() -> np.ndarray:
+    """(V,) the index of each vertex's mirror image across Anny's sagittal plane (x = 0; the rest
+    mesh is left-right symmetric to 0.4 mm)."""
+    from scipy.spatial import cKDTree
+
+    rest = rest_vertices()
+    return cKDTree(rest).query(rest * np.array([-1.0, 1.0, 1.0]))[1]
+
+
 @functools.lru_cache(maxsize=2)
 def hand_subset(side: str = "R") -> tuple[np.ndarray, np.ndarray]:
     """The hand of Anny's body mesh: (vertex indices (H,) into the body, faces (F, 3) into them).

@@ -11,7 +11,11 @@
    (ICP rounds on the parametric body; on a single-view scan, :func:`one_sidedness`, only points
    whose normals agree are matched) and NICP, started from that posed body with its
    stiffest levels skipped, brings it onto the surface.
-4. If even the best body explains the scan badly (``FALLBACK_SCORE``), or the fitted pose is
+4. If the refined body still explains a full scan poorly (``SWAP_SCORE``), the legs, then the
+   arms, are tried swapped left for right (a failure of LVD on wide poses: crossed limbs); a swap
+   that explains the scan better replaces the body. Not on single views, where ``fit_score``
+   cannot see the unseen side (measured: a leg swap chosen there went 24.5 -> 179.6 mm).
+5. If even the best body explains the scan badly (``FALLBACK_SCORE``), or the fitted pose is
    close to rest (``MILD_POSE_DEG``: there NICP alone from the rest template needs no twist of
    the limbs found and is often more exact), NICP alone runs too and the better fit wins. On a
    single-view scan ``fit_score`` cannot see NICP slide the unseen side, so there NICP alone wins
@@ -35,6 +39,8 @@ GOOD_FIT = 0.03  # metres: a fit_score of LVD's explained body below this needs 
 PARTIAL_SIDEDNESS = 0.3  # one_sidedness above this: a single-view scan
 SINGLE_VIEW_MAX_MOVE = 0.025  # metres: on a single view, NICP alone wins only if it moved the template less than this
 SINGLE_VIEW_SCORE_SLACK = 1.1  # ... and its fit_score is at most 10% above the Anny path's
+SWAP_SCORE = 0.018  # metres: above this fit_score of the refined body (full scans), the limbs swapped left for right are tried
+SWAP_ROUNDS, SWAP_VERTICES = 6, 3000  # the quick refinement that ranks a swap (scan rounds, vertices the losses see)
 VIEWS = ((0.0,), (180.0,), (180.0, 90.0, 270.0))  # degrees about the vertical, tried in turn while the fit is poor
 
 
@@ -61,6 +67,35 @@ def lvd_view(model, points: np.ndarray, tmpl, degrees: float):
     tp, rot, c = turned(points, degrees)
     v, conf, info = predict(model, tp, tmpl)
     return (v - c) @ rot + c, conf, info
+
+
+def swap_limbs(params, target, opts, deadline):
+    """The refined body ``params`` with its legs, or its arms, swapped left for right, refitted and
+    refined on the scan (quickly); the better-explaining swap as (fit_score, params, name), or None.
+
+    The swap is done on the body's vertices (V, 3): the left leg's vertices are sent where the
+    right leg's mirror vertices are, and back. The pose is restarted from a per-bone Procrustes on
+    those targets (no local minimum to cross), then fitted and refined on the scan.
+    """
+    from meshreg import anny_fit, body
+    from meshreg.api import fit_score
+
+    body_v = params.vertices(canonical=True)
+    mirror, parts, names = body.mirror_vertices(), body.vertex_parts(), body.PART_NAMES
+    quick = dataclasses.replace(opts, scan_rounds=SWAP_ROUNDS, vertex_subset=SWAP_VERTICES)
+    best = None
+    for name, group in (("legs", ("legs", "feet")), ("arms", ("arms", "hands"))):
+        deadline.check("the limb swap")
+        sel = np.isin(parts, [names.index(g) for g in group])
+        swapped = body_v.copy()
+        swapped[sel] = body_v[mirror[sel]]
+        start = dataclasses.replace(params, pose=anny_fit.procrustes_pose(params, swapped, np.ones(len(swapped))))
+        fitted = anny_fit.fit_correspondences(swapped, None, quick, init=start, deadline=deadline)
+        refined = anny_fit.refine_to_scan(fitted, target.points, None, None, quick, deadline, target.normals)
+        score = fit_score(refined.vertices(canonical=True), target.points)
+        if best is None or score < best[0]:
+            best = (score, refined, name)
+    return best
 
 
 def max_limb_deg(params) -> float:
@@ -115,6 +150,17 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     if body_score > FALLBACK_SCORE:  # LVD's start looks wrong: ask it from two more directions
         try_views(VIEWS[2])
         body_score, params, body_v = refine_best()
+    swap = None
+    if body_score > SWAP_SCORE and not partial:  # crossed limbs? (a single view's score cannot judge a swap)
+        t = time.perf_counter()
+        s_swap, p_swap, name_swap = swap_limbs(params, target, fo, deadline)
+        if s_swap < body_score:  # it explains the scan better even refined quickly: refine it fully
+            p_swap = anny_fit.refine_to_scan(p_swap, target.points, None, None, fo, deadline, target.normals)
+            v_swap = p_swap.vertices(canonical=True)
+            s_swap = fit_score(v_swap, target.points)
+            if s_swap < body_score:
+                body_score, params, body_v, swap = s_swap, p_swap, v_swap, name_swap
+        timings["limb_swap"] = time.perf_counter() - t
     t = time.perf_counter()
     start = tmpl.with_vertices(body_v)
     short = dataclasses.replace(opts, stiffness=tuple(opts.stiffness[SKIP_LEVELS:]) or opts.stiffness)
@@ -124,7 +170,8 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     name = lambda k: f"{k:g}deg"
     info = {"lvd_view": name(min(fits, key=lambda k: fits[k][0])), "lvd": predictions[0.0][2],
             "anny_fit_scores": {name(k): round(f[0], 5) for k, f in fits.items()},
-            "anny_body_score": round(body_score, 5), "anny_phenotype": params.phenotype.round(4).tolist()}
+            "anny_body_score": round(body_score, 5), "anny_phenotype": params.phenotype.round(4).tolist(),
+            "limb_swap": swap}
     result = {"template": start, "result": (verts, c, match), "history": history, "align": info, "landmarks": lm}
     score = fit_score(verts, target.points)
     info["hybrid_scores"] = {"anny": round(score, 5)}
