@@ -53,7 +53,7 @@ def main():
                 row[method]["lvd_seconds"] = reg.timings["lvd"]
             if method == "hybrid":
                 a = reg.info["prealign"]
-                row[method].update({k: a.get(k) for k in ("hybrid_choice", "hybrid_scores", "anny_fit_scores", "anny_max_joint_deg", "limb_swap", "anny_body_score",
+                row[method].update({k: a.get(k) for k in ("hybrid_choice", "hybrid_scores", "anny_fit_scores", "anny_max_joint_deg", "limb_repairs", "anny_body_score",
                                                           "scan_one_sidedness")})
                 row[method]["timings"] = {k: round(v, 3) for k, v in reg.timings.items()}
         rows.append(row)

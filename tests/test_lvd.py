@@ -195,10 +195,10 @@ def test_mirror_vertices_is_the_left_right_symmetry():
     assert (m[m] == np.arange(len(m))).mean() > 0.99
 
 
-def test_swap_limbs_uncrosses_crossed_legs():
+def test_repair_uncrosses_crossed_legs():
     """A body fitted with its legs crossed (each leg on the other's place, as LVD does on some wide
-    poses) is uncrossed by the leg swap: the swapped body explains the scan better and is nearer
-    the truth."""
+    poses) is uncrossed by the repair's swap stage: the swapped body explains the scan better and
+    is nearer the truth."""
     from types import SimpleNamespace
 
     from meshreg import anny_fit, body, geometry
@@ -219,7 +219,24 @@ def test_swap_limbs_uncrosses_crossed_legs():
     crossed = anny_fit.fit_correspondences(crossed_target, None, opts)
     scan = SimpleNamespace(points=truth[::3], normals=geometry.vertex_normals(truth, body.faces())[::3])
     s_crossed = fit_score(crossed.vertices(canonical=True), scan.points)
-    score, fixed, name = hybrid.swap_limbs(crossed, scan, opts, Deadline())
+    fixed, score, kept = hybrid.repair_limbs(crossed, s_crossed, scan, opts, Deadline(), stages=(hybrid.SWAPS,))
     err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1)[legs].mean()
-    assert name == "legs" and score < 0.7 * s_crossed, (name, score, s_crossed)
+    assert kept == ["legs swapped"] and score < 0.7 * s_crossed, (kept, score, s_crossed)
     assert err(fixed) < 0.3 * err(crossed), (err(fixed), err(crossed), score, s_crossed)
+
+
+def test_repair_moves():
+    """A reset move puts the knee and everything below it at rest and nothing else; the bone
+    tree's descendants are the limb's."""
+    from meshreg import body
+    from meshreg.anny_params import AnnyParams
+    from meshreg.methods import hybrid
+
+    labels = body.bone_labels()
+    below = [labels[i] for i in hybrid.descendants("lowerleg01.L")]
+    assert "foot.L" in below and "lowerleg01.L" in below and not any(b.endswith(".R") or b.startswith("upperleg") for b in below)
+    p = AnnyParams.neutral()
+    p.pose[:] = 0.1
+    moved = hybrid.limb_move(p, "lower leg.L at rest", None, None)
+    zero = np.flatnonzero(np.all(moved.pose == 0, axis=1))
+    assert set(zero) == set(hybrid.descendants("lowerleg01.L")) and np.all(p.pose == 0.1)

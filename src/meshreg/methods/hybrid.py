@@ -11,10 +11,12 @@
    (ICP rounds on the parametric body; on a single-view scan, :func:`one_sidedness`, only points
    whose normals agree are matched) and NICP, started from that posed body with its
    stiffest levels skipped, brings it onto the surface.
-4. If the refined body still explains a full scan poorly (``SWAP_SCORE``), the legs, then the
-   arms, are tried swapped left for right (a failure of LVD on wide poses: crossed limbs); a swap
-   that explains the scan better replaces the body. Not on single views, where ``fit_score``
-   cannot see the unseen side (measured: a leg swap chosen there went 24.5 -> 179.6 mm).
+4. If the refined body still explains a full scan poorly (``SWAP_SCORE``), it is repaired
+   (:func:`repair_limbs`): first the legs, or the arms, swapped left for right (LVD's failures on
+   wide poses include crossed limbs), then a lower leg or forearm put back at rest (a knee or
+   elbow bent the wrong way); a move that explains the scan better replaces the body. Not on
+   single views, where ``fit_score`` cannot see the unseen side (measured: a leg swap chosen
+   there went 24.5 -> 179.6 mm).
 5. If even the best body explains the scan badly (``FALLBACK_SCORE``), or the fitted pose is
    close to rest (``MILD_POSE_DEG``: there NICP alone from the rest template needs no twist of
    the limbs found and is often more exact), NICP alone runs too and the better fit wins. On a
@@ -39,8 +41,8 @@ GOOD_FIT = 0.03  # metres: a fit_score of LVD's explained body below this needs 
 PARTIAL_SIDEDNESS = 0.3  # one_sidedness above this: a single-view scan
 SINGLE_VIEW_MAX_MOVE = 0.025  # metres: on a single view, NICP alone wins only if it moved the template less than this
 SINGLE_VIEW_SCORE_SLACK = 1.1  # ... and its fit_score is at most 10% above the Anny path's
-SWAP_SCORE = 0.018  # metres: above this fit_score of the refined body (full scans), the limbs swapped left for right are tried
-SWAP_ROUNDS, SWAP_VERTICES = 6, 3000  # the quick refinement that ranks a swap (scan rounds, vertices the losses see)
+SWAP_SCORE = 0.018  # metres: above this fit_score of the refined body (full scans), its limbs are repaired
+SWAP_ROUNDS, SWAP_VERTICES = 6, 3000  # the quick refinement that ranks a repair move (scan rounds, vertices the losses see)
 VIEWS = ((0.0,), (180.0,), (180.0, 90.0, 270.0))  # degrees about the vertical, tried in turn while the fit is poor
 
 
@@ -69,33 +71,70 @@ def lvd_view(model, points: np.ndarray, tmpl, degrees: float):
     return (v - c) @ rot + c, conf, info
 
 
-def swap_limbs(params, target, opts, deadline):
-    """The refined body ``params`` with its legs, or its arms, swapped left for right, refitted and
-    refined on the scan (quickly); the better-explaining swap as (fit_score, params, name), or None.
+SWAPS = ("legs swapped", "arms swapped")  # the repair's first stage
+RESETS = ("lower leg.L at rest", "lower leg.R at rest", "forearm.L at rest", "forearm.R at rest")  # its second
 
-    The swap is done on the body's vertices (V, 3): the left leg's vertices are sent where the
-    right leg's mirror vertices are, and back. The pose is restarted from a per-bone Procrustes on
-    those targets (no local minimum to cross), then fitted and refined on the scan.
-    """
+
+def descendants(bone: str) -> np.ndarray:
+    """Indices of ``bone`` and every bone below it in Anny's kinematic tree."""
+    from meshreg import body
+
+    labels, parents = body.bone_labels(), list(body.anny_model().bone_parents)
+    out = {labels.index(bone)}
+    for j, p in enumerate(parents):  # parents come before their children
+        if p in out:
+            out.add(j)
+    return np.array(sorted(out))
+
+
+def limb_move(params, name: str, opts, deadline):
+    """The body ``params`` changed by one repair move: a swap (the legs', or the arms', vertices (V, 3)
+    sent where their mirror vertices are, the pose restarted from a per-bone Procrustes on those
+    targets so that no local minimum has to be crossed, then fitted), or a lower limb (knee or elbow
+    and below) put back at rest."""
     from meshreg import anny_fit, body
+
+    if name in SWAPS:
+        parts, names = body.vertex_parts(), body.PART_NAMES
+        group = ("legs", "feet") if name.startswith("legs") else ("arms", "hands")
+        sel = np.isin(parts, [names.index(g) for g in group])
+        body_v = params.vertices(canonical=True)
+        swapped = body_v.copy()
+        swapped[sel] = body_v[body.mirror_vertices()[sel]]
+        start = dataclasses.replace(params, pose=anny_fit.procrustes_pose(params, swapped, np.ones(len(swapped))))
+        return anny_fit.fit_correspondences(swapped, None, opts, init=start, deadline=deadline)
+    limb, side = name.split(" at rest")[0].rsplit(".", 1)
+    out = dataclasses.replace(params, pose=params.pose.copy())
+    out.pose[descendants({"lower leg": "lowerleg01", "forearm": "lowerarm01"}[limb] + "." + side)] = 0.0
+    return out
+
+
+def repair_limbs(params, score: float, target, opts, deadline, stages=(SWAPS, RESETS)):
+    """Repair of a refined body that explains the scan poorly: in each stage every move
+    (:func:`limb_move`) is refined on the scan quickly (``SWAP_ROUNDS`` rounds on ``SWAP_VERTICES``
+    vertices) and the best-explaining one, if better than the body, is refined fully and kept if it
+    is still better. Returns (params, fit_score, names of the moves kept)."""
+    from meshreg import anny_fit
     from meshreg.api import fit_score
 
-    body_v = params.vertices(canonical=True)
-    mirror, parts, names = body.mirror_vertices(), body.vertex_parts(), body.PART_NAMES
     quick = dataclasses.replace(opts, scan_rounds=SWAP_ROUNDS, vertex_subset=SWAP_VERTICES)
-    best = None
-    for name, group in (("legs", ("legs", "feet")), ("arms", ("arms", "hands"))):
-        deadline.check("the limb swap")
-        sel = np.isin(parts, [names.index(g) for g in group])
-        swapped = body_v.copy()
-        swapped[sel] = body_v[mirror[sel]]
-        start = dataclasses.replace(params, pose=anny_fit.procrustes_pose(params, swapped, np.ones(len(swapped))))
-        fitted = anny_fit.fit_correspondences(swapped, None, quick, init=start, deadline=deadline)
-        refined = anny_fit.refine_to_scan(fitted, target.points, None, None, quick, deadline, target.normals)
-        score = fit_score(refined.vertices(canonical=True), target.points)
-        if best is None or score < best[0]:
-            best = (score, refined, name)
-    return best
+    kept = []
+    for stage in stages:
+        best = None
+        for name in stage:
+            deadline.check("the limb repair")
+            moved = anny_fit.refine_to_scan(limb_move(params, name, quick, deadline), target.points, None, None, quick,
+                                            deadline, target.normals)
+            s = fit_score(moved.vertices(canonical=True), target.points)
+            if best is None or s < best[0]:
+                best = (s, moved, name)
+        if best[0] < score:  # better even refined quickly: refine it fully
+            full = anny_fit.refine_to_scan(best[1], target.points, None, None, opts, deadline, target.normals)
+            s = fit_score(full.vertices(canonical=True), target.points)
+            if s < score:
+                params, score = full, s
+                kept.append(best[2])
+    return params, score, kept
 
 
 def max_limb_deg(params) -> float:
@@ -150,17 +189,12 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     if body_score > FALLBACK_SCORE:  # LVD's start looks wrong: ask it from two more directions
         try_views(VIEWS[2])
         body_score, params, body_v = refine_best()
-    swap = None
-    if body_score > SWAP_SCORE and not partial:  # crossed limbs? (a single view's score cannot judge a swap)
+    repairs = None
+    if body_score > SWAP_SCORE and not partial:  # crossed or bent-back limbs? (a single view's score cannot judge)
         t = time.perf_counter()
-        s_swap, p_swap, name_swap = swap_limbs(params, target, fo, deadline)
-        if s_swap < body_score:  # it explains the scan better even refined quickly: refine it fully
-            p_swap = anny_fit.refine_to_scan(p_swap, target.points, None, None, fo, deadline, target.normals)
-            v_swap = p_swap.vertices(canonical=True)
-            s_swap = fit_score(v_swap, target.points)
-            if s_swap < body_score:
-                body_score, params, body_v, swap = s_swap, p_swap, v_swap, name_swap
-        timings["limb_swap"] = time.perf_counter() - t
+        params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline)
+        body_v = params.vertices(canonical=True)
+        timings["limb_repair"] = time.perf_counter() - t
     t = time.perf_counter()
     start = tmpl.with_vertices(body_v)
     short = dataclasses.replace(opts, stiffness=tuple(opts.stiffness[SKIP_LEVELS:]) or opts.stiffness)
@@ -171,7 +205,7 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     info = {"lvd_view": name(min(fits, key=lambda k: fits[k][0])), "lvd": predictions[0.0][2],
             "anny_fit_scores": {name(k): round(f[0], 5) for k, f in fits.items()},
             "anny_body_score": round(body_score, 5), "anny_phenotype": params.phenotype.round(4).tolist(),
-            "limb_swap": swap}
+            "limb_repairs": repairs}
     result = {"template": start, "result": (verts, c, match), "history": history, "align": info, "landmarks": lm}
     score = fit_score(verts, target.points)
     info["hybrid_scores"] = {"anny": round(score, 5)}
