@@ -11,7 +11,7 @@
    (ICP rounds on the parametric body; on a single-view scan, :func:`one_sidedness`, only points
    whose normals agree are matched) and NICP, started from that posed body with its
    stiffest levels skipped, brings it onto the surface.
-4. If the refined body still explains a full scan poorly (``SWAP_SCORE``), it is repaired
+4. If the refined body still explains a full scan poorly (``REPAIR_SCORE``), it is repaired
    (:func:`repair_limbs`): first the legs, or the arms, swapped left for right (LVD's failures on
    wide poses include crossed limbs), then a lower leg or forearm put back at rest (a knee or
    elbow bent the wrong way); a move that explains the scan better replaces the body. Not on
@@ -41,8 +41,8 @@ GOOD_FIT = 0.03  # metres: a fit_score of LVD's explained body below this needs 
 PARTIAL_SIDEDNESS = 0.3  # one_sidedness above this: a single-view scan
 SINGLE_VIEW_MAX_MOVE = 0.025  # metres: on a single view, NICP alone wins only if it moved the template less than this
 SINGLE_VIEW_SCORE_SLACK = 1.1  # ... and its fit_score is at most 10% above the Anny path's
-SWAP_SCORE = 0.018  # metres: above this fit_score of the refined body (full scans), its limbs are repaired
-SWAP_ROUNDS, SWAP_VERTICES = 6, 3000  # the quick refinement that ranks a repair move (scan rounds, vertices the losses see)
+REPAIR_SCORE = 0.015  # metres: above this fit_score of the refined body (full scans), its limbs are repaired
+REPAIR_ROUNDS, REPAIR_VERTICES = 6, 3000  # the quick refinement that ranks a repair move (scan rounds, vertices the losses see)
 VIEWS = ((0.0,), (180.0,), (180.0, 90.0, 270.0))  # degrees about the vertical, tried in turn while the fit is poor
 
 
@@ -111,13 +111,13 @@ def limb_move(params, name: str, opts, deadline):
 
 def repair_limbs(params, score: float, target, opts, deadline, stages=(SWAPS, RESETS)):
     """Repair of a refined body that explains the scan poorly: in each stage every move
-    (:func:`limb_move`) is refined on the scan quickly (``SWAP_ROUNDS`` rounds on ``SWAP_VERTICES``
+    (:func:`limb_move`) is refined on the scan quickly (``REPAIR_ROUNDS`` rounds on ``REPAIR_VERTICES``
     vertices) and the best-explaining one, if better than the body, is refined fully and kept if it
     is still better. Returns (params, fit_score, names of the moves kept)."""
     from meshreg import anny_fit
     from meshreg.api import fit_score
 
-    quick = dataclasses.replace(opts, scan_rounds=SWAP_ROUNDS, vertex_subset=SWAP_VERTICES)
+    quick = dataclasses.replace(opts, scan_rounds=REPAIR_ROUNDS, vertex_subset=REPAIR_VERTICES)
     kept = []
     for stage in stages:
         best = None
@@ -190,7 +190,7 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
         try_views(VIEWS[2])
         body_score, params, body_v = refine_best()
     repairs = None
-    if body_score > SWAP_SCORE and not partial:  # crossed or bent-back limbs? (a single view's score cannot judge)
+    if body_score > REPAIR_SCORE and not partial:  # crossed or bent-back limbs? (a single view's score cannot judge)
         t = time.perf_counter()
         params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline)
         body_v = params.vertices(canonical=True)
