@@ -9,15 +9,15 @@
    confidence-weighted, robust): a body model cannot follow LVD's local errors.
 3. The better-explaining body (``fit_score`` on the scan) is refined on the scan's surface
    (ICP rounds on the parametric body; on a single-view scan, :func:`one_sidedness`, only points
-   whose normals agree are matched) and NICP, started from that posed body with its
-   stiffest levels skipped, brings it onto the surface.
+   whose normals agree are matched).
 4. If the refined body still explains a full scan poorly (``REPAIR_SCORE``), it is repaired
    (:func:`repair_limbs`): first the legs, or the arms, swapped left for right (LVD's failures on
    wide poses include crossed limbs), then a lower leg or forearm put back at rest (a knee or
-   elbow bent the wrong way); a move that explains the scan better replaces the body. Not on
-   single views, where ``fit_score`` cannot see the unseen side (measured: a leg swap chosen
-   there went 24.5 -> 179.6 mm).
-5. If even the best body explains the scan badly (``FALLBACK_SCORE``), or the fitted pose is
+   elbow bent the wrong way), again while a pass keeps a move; a move that explains the scan
+   better replaces the body. Not on single views, where ``fit_score`` cannot see the unseen side
+   (measured: a leg swap chosen there went 24.5 -> 179.6 mm).
+5. NICP, started from that posed body with its stiffest levels skipped, brings it onto the surface.
+6. If even the best body explains the scan badly (``FALLBACK_SCORE``), or the fitted pose is
    close to rest (``MILD_POSE_DEG``: there NICP alone from the rest template needs no twist of
    the limbs found and is often more exact), NICP alone runs too and the better fit wins. On a
    single-view scan ``fit_score`` cannot see NICP slide the unseen side, so there NICP alone wins
@@ -42,6 +42,7 @@ PARTIAL_SIDEDNESS = 0.3  # one_sidedness above this: a single-view scan
 SINGLE_VIEW_MAX_MOVE = 0.025  # metres: on a single view, NICP alone wins only if it moved the template less than this
 SINGLE_VIEW_SCORE_SLACK = 1.1  # ... and its fit_score is at most 10% above the Anny path's
 REPAIR_SCORE = 0.015  # metres: above this fit_score of the refined body (full scans), its limbs are repaired
+REPAIR_PASSES = 3  # the repair's stages run again while a pass keeps a move, at most this many passes
 REPAIR_ROUNDS, REPAIR_VERTICES = 6, 3000  # the quick refinement that ranks a repair move (scan rounds, vertices the losses see)
 VIEWS = ((0.0,), (180.0,), (180.0, 90.0, 270.0))  # degrees about the vertical, tried in turn while the fit is poor
 
@@ -73,6 +74,7 @@ def lvd_view(model, points: np.ndarray, tmpl, degrees: float):
 
 SWAPS = ("legs swapped", "arms swapped")  # the repair's first stage
 RESETS = ("lower leg.L at rest", "lower leg.R at rest", "forearm.L at rest", "forearm.R at rest")  # its second
+RESET_BONES = {"lower leg": "lowerleg01", "forearm": "lowerarm01", "leg": "upperleg01", "arm": "upperarm01"}  # limb -> its top bone
 
 
 def descendants(bone: str) -> np.ndarray:
@@ -105,35 +107,41 @@ def limb_move(params, name: str, opts, deadline):
         return anny_fit.fit_correspondences(swapped, None, opts, init=start, deadline=deadline)
     limb, side = name.split(" at rest")[0].rsplit(".", 1)
     out = dataclasses.replace(params, pose=params.pose.copy())
-    out.pose[descendants({"lower leg": "lowerleg01", "forearm": "lowerarm01"}[limb] + "." + side)] = 0.0
+    out.pose[descendants(RESET_BONES[limb] + "." + side)] = 0.0
     return out
 
 
-def repair_limbs(params, score: float, target, opts, deadline, stages=(SWAPS, RESETS)):
+def repair_limbs(params, score: float, target, opts, deadline, stages=None):
     """Repair of a refined body that explains the scan poorly: in each stage every move
     (:func:`limb_move`) is refined on the scan quickly (``REPAIR_ROUNDS`` rounds on ``REPAIR_VERTICES``
     vertices) and the best-explaining one, if better than the body, is refined fully and kept if it
-    is still better. Returns (params, fit_score, names of the moves kept)."""
+    is still better. The stages run again while a pass keeps a move (``REPAIR_PASSES`` at most: a
+    forearm reset twice measured 42.6 -> 13.5 mm where once gave 42.6). ``stages``: tuples of move
+    names, default (SWAPS, RESETS). Returns (params, fit_score, names of the moves kept)."""
     from meshreg import anny_fit
     from meshreg.api import fit_score
 
     quick = dataclasses.replace(opts, scan_rounds=REPAIR_ROUNDS, vertex_subset=REPAIR_VERTICES)
     kept = []
-    for stage in stages:
-        best = None
-        for name in stage:
-            deadline.check("the limb repair")
-            moved = anny_fit.refine_to_scan(limb_move(params, name, quick, deadline), target.points, None, None, quick,
-                                            deadline, target.normals)
-            s = fit_score(moved.vertices(canonical=True), target.points)
-            if best is None or s < best[0]:
-                best = (s, moved, name)
-        if best[0] < score:  # better even refined quickly: refine it fully
-            full = anny_fit.refine_to_scan(best[1], target.points, None, None, opts, deadline, target.normals)
-            s = fit_score(full.vertices(canonical=True), target.points)
-            if s < score:
-                params, score = full, s
-                kept.append(best[2])
+    for _ in range(REPAIR_PASSES):
+        before = len(kept)
+        for stage in stages or (SWAPS, RESETS):
+            best = None
+            for name in stage:
+                deadline.check("the limb repair")
+                moved = anny_fit.refine_to_scan(limb_move(params, name, quick, deadline), target.points, None, None,
+                                                quick, deadline, target.normals)
+                s = fit_score(moved.vertices(canonical=True), target.points)
+                if best is None or s < best[0]:
+                    best = (s, moved, name)
+            if best[0] < score:  # better even refined quickly: refine it fully
+                full = anny_fit.refine_to_scan(best[1], target.points, None, None, opts, deadline, target.normals)
+                s = fit_score(full.vertices(canonical=True), target.points)
+                if s < score:
+                    params, score = full, s
+                    kept.append(best[2])
+        if len(kept) == before:
+            break
     return params, score, kept
 
 
