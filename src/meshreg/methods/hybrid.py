@@ -27,6 +27,7 @@
 from __future__ import annotations
 
 import dataclasses
+import sys
 import time
 
 import numpy as np
@@ -200,6 +201,9 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     repairs = None
     if body_score > REPAIR_SCORE and not partial:  # crossed or bent-back limbs? (a single view's score cannot judge)
         t = time.perf_counter()
+        if progress:
+            print(f"hybrid: the fitted body explains the scan poorly (fit score {body_score * 1000:.1f} mm): "
+                  "repairing its limbs (up to ~45 s) ...", file=sys.stderr, flush=True)
         params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline)
         body_v = params.vertices(canonical=True)
         timings["limb_repair"] = time.perf_counter() - t
