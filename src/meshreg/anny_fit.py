@@ -5,7 +5,7 @@ minimises a robust (Cauchy) distance between Anny's posed vertices and the targe
 by the registration's confidence, in three stages, each by L-BFGS through Anny's
 differentiable skinning (~13 ms per evaluation on this CPU):
 
-1. global: placement and phenotype, on the torso and head only (limbs still at rest);
+1. global: placement, then phenotype (Gauss-Newton) and pose (per-bone Procrustes), alternated;
 2. limbs: + the spine, neck, head, arms and legs (the bones with joint limits);
 3. everything: + hands, feet, toes and the rest, with a weak pull toward rest.
 
@@ -330,8 +330,6 @@ def fit_correspondences(target: np.ndarray, weights: np.ndarray | None = None, o
     weights: (V,) per-vertex trust in [0, 1] (a registration's confidence), default all 1.
     Returns the fitted :class:`AnnyParams`; ``info`` holds per-stage losses and the RMS distance.
     """
-    from meshreg import body
-
     opts = opts or FitOptions()
     deadline = deadline or Deadline()
     target = np.asarray(target, np.float64)
