@@ -410,14 +410,18 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     faces = body_faces()
     for r in range(opts.scan_rounds):
         deadline.check("the Anny fit (scan refinement)")
-        with torch.no_grad():
-            v = prob.body().numpy()
-        if n_t is None or not opts.scan_normal_match:
+        match_normals = n_t is not None and opts.scan_normal_match
+        if match_normals and sub is not None:  # the normals need the whole body
+            full = prob.params().vertices(canonical=True)
+            v, vn = full[sub], geometry.vertex_normals(full, faces)[sub]
+        else:
+            with torch.no_grad():
+                v = prob.body().numpy()
+            vn = geometry.vertex_normals(v, faces) if match_normals else None
+        if not match_normals:
             d_v, near_v = cKDTree(v).query(pts, workers=2)  # scan -> body
             d_b, near_p = tree.query(v, workers=2)  # body -> scan
         else:  # nearest among the k nearest whose normals agree (no front-to-back matches)
-            vn = geometry.vertex_normals(v if sub is None else prob.params().vertices(canonical=True), faces)
-            vn = vn if sub is None else vn[sub]
             d_v, near_v = _compatible(cKDTree(v), pts, normals[pick], vn)
             d_b, near_p = _compatible(tree, v, vn, normals[pick])
         ok = d_b < 0.05

@@ -75,7 +75,7 @@ def lvd_view(model, points: np.ndarray, tmpl, degrees: float):
 
 SWAPS = ("legs swapped", "arms swapped")  # the repair's first stage
 RESETS = ("lower leg.L at rest", "lower leg.R at rest", "forearm.L at rest", "forearm.R at rest")  # its second
-RESET_BONES = {"lower leg": "lowerleg01", "forearm": "lowerarm01", "leg": "upperleg01", "arm": "upperarm01"}  # limb -> its top bone
+RESET_BONES = {"lower leg": "lowerleg01", "forearm": "lowerarm01"}  # limb -> its top bone
 
 
 def descendants(bone: str) -> np.ndarray:
