@@ -225,6 +225,40 @@ def test_repair_uncrosses_crossed_legs():
     assert err(fixed) < 0.3 * err(crossed), (err(fixed), err(crossed), score, s_crossed)
 
 
+def test_head_repair_on_a_single_view():
+    """A body fitted with its head turned (as it often is on a single view seen from behind, where
+    LVD is weakest) has its head put back at rest and refined on the visible side alone: it
+    explains the scan better and its head is nearer the truth."""
+    from types import SimpleNamespace
+
+    from meshreg import anny_fit, body, geometry
+    from meshreg.anny_params import AnnyParams
+    from meshreg.api import fit_score
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+    from meshreg.synth import visible_from
+
+    labels = body.bone_labels()
+    p = AnnyParams.neutral()
+    p.pose[labels.index("upperarm01.L")] = [0.0, 0.0, 0.4]
+    p.pose[labels.index("neck01")] = [0.1, 0.0, 0.0]
+    truth = p.vertices(canonical=True)
+    normals = geometry.vertex_normals(truth, body.faces())
+    seen = visible_from(truth, normals, 90.0)  # from behind (Anny faces -y), as a depth camera would
+    scan = SimpleNamespace(points=truth[seen], normals=normals[seen])
+    turned = AnnyParams.neutral()
+    turned.pose[:] = p.pose
+    turned.pose[labels.index("neck02")] = [0.0, 0.0, 0.5]
+    turned.pose[labels.index("head")] = [0.0, 0.0, 0.3]
+    opts = anny_fit.FitOptions(scan_rounds=4, scan_normal_match=True)
+    s_turned = fit_score(turned.vertices(canonical=True), scan.points)
+    fixed, score, kept = hybrid.repair_limbs(turned, s_turned, scan, opts, Deadline(), stages=((hybrid.HEAD_RESET,),), passes=1)
+    head = body.vertex_parts() == body.PART_NAMES.index("head")
+    err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1)[head].mean()
+    assert kept == [hybrid.HEAD_RESET] and score < s_turned, (kept, score, s_turned)
+    assert err(fixed) < 0.3 * err(turned), (err(fixed), err(turned))
+
+
 def test_repair_moves():
     """A reset move puts the knee and everything below it at rest and nothing else; the bone
     tree's descendants are the limb's."""
@@ -240,3 +274,6 @@ def test_repair_moves():
     moved = hybrid.limb_move(p, "lower leg.L at rest", None, None)
     zero = np.flatnonzero(np.all(moved.pose == 0, axis=1))
     assert set(zero) == set(hybrid.descendants("lowerleg01.L")) and np.all(p.pose == 0.1)
+    head = hybrid.limb_move(p, hybrid.HEAD_RESET, None, None)
+    zero = {labels[i] for i in np.flatnonzero(np.all(head.pose == 0, axis=1))}
+    assert zero == {"neck01", "neck02", "neck03", "head", "eye.L", "eye.R"}, zero

@@ -15,7 +15,10 @@
    wide poses include crossed limbs), then a lower leg or forearm put back at rest (a knee or
    elbow bent the wrong way), again while a pass keeps a move; a move that explains the scan
    better replaces the body. Not on single views, where ``fit_score`` cannot see the unseen side
-   (measured: a leg swap chosen there went 24.5 -> 179.6 mm).
+   (measured: a leg swap chosen there went 24.5 -> 179.6 mm); there the one move is the neck and
+   head put back at rest (``HEAD_RESET``): LVD is weakest on views from behind, and the fitted
+   head turns 30-60 degrees with its errors (measured on 15 single views: 9 better, by up to
+   57 mm, one 2.6 mm worse, mean 44.8 -> 37.0 mm).
 5. NICP, started from that posed body with its stiffest levels skipped, brings it onto the surface.
 6. If even the best body explains the scan badly (``FALLBACK_SCORE``), or the fitted pose is
    close to rest (``MILD_POSE_DEG``: there NICP alone from the rest template needs no twist of
@@ -76,6 +79,7 @@ def lvd_view(model, points: np.ndarray, tmpl, degrees: float):
 SWAPS = ("legs swapped", "arms swapped")  # the repair's first stage
 RESETS = ("lower leg.L at rest", "lower leg.R at rest", "forearm.L at rest", "forearm.R at rest")  # its second
 RESET_BONES = {"lower leg": "lowerleg01", "forearm": "lowerarm01"}  # limb -> its top bone
+HEAD_RESET = "head at rest"  # the single views' move: the neck and head (and the eyes) at rest
 
 
 def descendants(bone: str) -> np.ndarray:
@@ -94,9 +98,13 @@ def limb_move(params, name: str, opts, deadline):
     """The body ``params`` changed by one repair move: a swap (the legs', or the arms', vertices (V, 3)
     sent where their mirror vertices are, the pose restarted from a per-bone Procrustes on those
     targets so that no local minimum has to be crossed, then fitted), or a lower limb (knee or elbow
-    and below) put back at rest."""
+    and below) put back at rest, or (``HEAD_RESET``) the neck and head."""
     from meshreg import anny_fit, body
 
+    if name == HEAD_RESET:
+        out = dataclasses.replace(params, pose=params.pose.copy())
+        out.pose[descendants("neck01")] = 0.0
+        return out
     if name in SWAPS:
         parts, names = body.vertex_parts(), body.PART_NAMES
         group = ("legs", "feet") if name.startswith("legs") else ("arms", "hands")
@@ -112,19 +120,20 @@ def limb_move(params, name: str, opts, deadline):
     return out
 
 
-def repair_limbs(params, score: float, target, opts, deadline, stages=None):
+def repair_limbs(params, score: float, target, opts, deadline, stages=None, passes: int = REPAIR_PASSES):
     """Repair of a refined body that explains the scan poorly: in each stage every move
     (:func:`limb_move`) is refined on the scan quickly (``REPAIR_ROUNDS`` rounds on ``REPAIR_VERTICES``
     vertices) and the best-explaining one, if better than the body, is refined fully and kept if it
     is still better. The stages run again while a pass keeps a move (``REPAIR_PASSES`` at most: a
     forearm reset twice measured 42.6 -> 13.5 mm where once gave 42.6). ``stages``: tuples of move
-    names, default (SWAPS, RESETS). Returns (params, fit_score, names of the moves kept)."""
+    names, default (SWAPS, RESETS); ``passes``: at most this many. Returns (params, fit_score, names of
+    the moves kept)."""
     from meshreg import anny_fit
     from meshreg.api import fit_score
 
     quick = dataclasses.replace(opts, scan_rounds=REPAIR_ROUNDS, vertex_subset=REPAIR_VERTICES)
     kept = []
-    for _ in range(REPAIR_PASSES):
+    for _ in range(passes):
         before = len(kept)
         for stage in stages or (SWAPS, RESETS):
             best = None
@@ -207,6 +216,11 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
         params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline)
         body_v = params.vertices(canonical=True)
         timings["limb_repair"] = time.perf_counter() - t
+    elif partial:  # the fitted head often turns with LVD's errors on a view from behind: retry it at rest
+        t = time.perf_counter()
+        params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, stages=((HEAD_RESET,),), passes=1)
+        body_v = params.vertices(canonical=True)
+        timings["head_repair"] = time.perf_counter() - t
     t = time.perf_counter()
     start = tmpl.with_vertices(body_v)
     short = dataclasses.replace(opts, stiffness=tuple(opts.stiffness[SKIP_LEVELS:]) or opts.stiffness)
