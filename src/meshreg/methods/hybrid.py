@@ -17,8 +17,8 @@
    better replaces the body. Not on single views, where ``fit_score`` cannot see the unseen side
    (measured: a leg swap chosen there went 24.5 -> 179.6 mm); there the one move is the neck and
    head put back at rest (``HEAD_RESET``): LVD is weakest on views from behind, and the fitted
-   head turns 30-60 degrees with its errors (measured on 15 single views: 9 better, by up to
-   57 mm, one 2.6 mm worse, mean 44.8 -> 37.0 mm).
+   head turns 30-60 degrees with its errors (measured on 24 single views: 15 better, by up to
+   57 mm, one 2.6 mm worse, mean 42.4 -> 35.8 mm; ``limb_repairs`` in the report names it).
 5. NICP, started from that posed body with its stiffest levels skipped, brings it onto the surface.
 6. If even the best body explains the scan badly (``FALLBACK_SCORE``), or the fitted pose is
    close to rest (``MILD_POSE_DEG``: there NICP alone from the rest template needs no twist of
