@@ -55,7 +55,7 @@ def test_one_training_step_lowers_the_wrap_loss(sample):
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
     assert losses[-1] < losses[0]
 
 
