@@ -78,8 +78,9 @@ def lvd_view(model, points: np.ndarray, tmpl, degrees: float):
 
 SWAPS = ("legs swapped", "arms swapped")  # the repair's first stage
 RESETS = ("lower leg.L at rest", "lower leg.R at rest", "forearm.L at rest", "forearm.R at rest")  # its second
-RESET_BONES = {"lower leg": "lowerleg01", "forearm": "lowerarm01"}  # limb -> its top bone
 HEAD_RESET = "head at rest"  # the single views' move: the neck and head (and the eyes) at rest
+RESET_TOP = {"lower leg.L at rest": "lowerleg01.L", "lower leg.R at rest": "lowerleg01.R", "forearm.L at rest": "lowerarm01.L",
+             "forearm.R at rest": "lowerarm01.R", HEAD_RESET: "neck01"}  # reset move -> the top bone it puts at rest
 
 
 def descendants(bone: str) -> np.ndarray:
@@ -97,14 +98,10 @@ def descendants(bone: str) -> np.ndarray:
 def limb_move(params, name: str, opts, deadline):
     """The body ``params`` changed by one repair move: a swap (the legs', or the arms', vertices (V, 3)
     sent where their mirror vertices are, the pose restarted from a per-bone Procrustes on those
-    targets so that no local minimum has to be crossed, then fitted), or a lower limb (knee or elbow
-    and below) put back at rest, or (``HEAD_RESET``) the neck and head."""
+    targets so that no local minimum has to be crossed, then fitted), or a bone and every bone below
+    it put back at rest (``RESET_TOP``: a knee or elbow, or with ``HEAD_RESET`` the neck)."""
     from meshreg import anny_fit, body
 
-    if name == HEAD_RESET:
-        out = dataclasses.replace(params, pose=params.pose.copy())
-        out.pose[descendants("neck01")] = 0.0
-        return out
     if name in SWAPS:
         parts, names = body.vertex_parts(), body.PART_NAMES
         group = ("legs", "feet") if name.startswith("legs") else ("arms", "hands")
@@ -114,9 +111,8 @@ def limb_move(params, name: str, opts, deadline):
         swapped[sel] = body_v[body.mirror_vertices()[sel]]
         start = dataclasses.replace(params, pose=anny_fit.procrustes_pose(params, swapped, np.ones(len(swapped))))
         return anny_fit.fit_correspondences(swapped, None, opts, init=start, deadline=deadline)
-    limb, side = name.split(" at rest")[0].rsplit(".", 1)
     out = dataclasses.replace(params, pose=params.pose.copy())
-    out.pose[descendants(RESET_BONES[limb] + "." + side)] = 0.0
+    out.pose[descendants(RESET_TOP[name])] = 0.0
     return out
 
 
@@ -208,19 +204,17 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
         try_views(VIEWS[2])
         body_score, params, body_v = refine_best()
     repairs = None
-    if body_score > REPAIR_SCORE and not partial:  # crossed or bent-back limbs? (a single view's score cannot judge)
+    # full scans: crossed or bent-back limbs? single views (whose score cannot judge limbs): the
+    # fitted head often turns with LVD's errors on a view from behind, so it is retried at rest
+    if partial or body_score > REPAIR_SCORE:
         t = time.perf_counter()
-        if progress:
+        if progress and not partial:
             print(f"hybrid: the fitted body explains the scan poorly (fit score {body_score * 1000:.1f} mm): "
                   "repairing its limbs (up to ~45 s) ...", file=sys.stderr, flush=True)
-        params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline)
+        moves = {"stages": ((HEAD_RESET,),), "passes": 1} if partial else {}
+        params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, **moves)
         body_v = params.vertices(canonical=True)
-        timings["limb_repair"] = time.perf_counter() - t
-    elif partial:  # the fitted head often turns with LVD's errors on a view from behind: retry it at rest
-        t = time.perf_counter()
-        params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, stages=((HEAD_RESET,),), passes=1)
-        body_v = params.vertices(canonical=True)
-        timings["head_repair"] = time.perf_counter() - t
+        timings["head_repair" if partial else "limb_repair"] = time.perf_counter() - t
     t = time.perf_counter()
     start = tmpl.with_vertices(body_v)
     short = dataclasses.replace(opts, stiffness=tuple(opts.stiffness[SKIP_LEVELS:]) or opts.stiffness)
