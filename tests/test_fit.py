@@ -76,6 +76,40 @@ def test_forward_on_a_vertex_subset_is_the_full_bodys_rows(anny, dtype):
     assert (grads[1][1] - grads[0][1]).abs().max() < tol * 10
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_posed_joints_are_annys_skeleton(anny, dtype):
+    """posed_joints gives Anny's own posed bone heads, differentiably (finite gradients)."""
+    from meshreg import body
+    from meshreg.anny_params import pose_matrices, posed_joints
+
+    truth, _ = _truth(3, 0.8)
+    ph, pose, rot, tr, _ = truth.tensors()
+    with torch.no_grad():
+        ref = body.anny_model()(pose_parameters=pose_matrices(pose, rot, tr), phenotype_kwargs=ph)["bone_poses"][0, :, :3, 3].numpy()
+    pose = pose.to(dtype).clone().requires_grad_()
+    out = posed_joints(ph.to(dtype), pose, rot.to(dtype), tr.to(dtype))[0]
+    assert np.abs(out.detach().numpy() - ref).max() < (1e-4 if dtype == torch.float32 else 1e-9)
+    assert np.abs(truth.joints(canonical=True) - ref).max() < 1e-9
+    out.square().sum().backward()
+    assert torch.isfinite(pose.grad).all() and pose.grad.abs().max() > 0
+
+
+def test_fit_joints_recovers_a_skeleton(anny):
+    """Fitting pose and placement to a posed body's bone heads from the rest pose, turned away,
+    puts the skeleton back within a few centimetres and the body's surface near the truth."""
+    import dataclasses
+
+    from meshreg.anny_fit import fit_joints
+
+    truth, _ = _truth(5, 0.35)
+    start = dataclasses.replace(truth, pose=np.zeros_like(truth.pose), rotation=truth.rotation + [0.0, 0.0, 0.6])
+    fit = fit_joints(start, truth.joints(canonical=True))
+    rms = np.sqrt(np.square(fit.joints(canonical=True) - truth.joints(canonical=True)).sum(1).mean())
+    v2v = np.linalg.norm(fit.vertices(canonical=True) - truth.vertices(canonical=True), axis=1).mean()
+    v2v_start = np.linalg.norm(start.vertices(canonical=True) - truth.vertices(canonical=True), axis=1).mean()
+    assert rms < 0.02 and v2v < 0.3 * v2v_start, (rms, v2v, v2v_start)
+
+
 def test_linear_rest_model_matches_anny_near_its_phenotype(anny):
     """The linearised rest model is Anny's at its phenotype, close nearby, and differentiable;
     at the top of the phenotype range it differentiates backwards."""

@@ -225,6 +225,37 @@ def test_repair_uncrosses_crossed_legs():
     assert err(fixed) < 0.3 * err(crossed), (err(fixed), err(crossed), score, s_crossed)
 
 
+def test_repair_flips_a_body_fitted_facing_backwards():
+    """A body fitted facing the wrong way (its skeleton mirrored onto the scan's, as a front-to-back
+    confusion of LVD leaves it) is turned round by the repair's flip: the flipped body explains the
+    scan better and is nearer the truth."""
+    from types import SimpleNamespace
+
+    from meshreg import anny_fit, body, geometry
+    from meshreg.anny_params import AnnyParams
+    from meshreg.api import fit_score
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+
+    p = AnnyParams.neutral()  # one leg forward, one arm out: not left-right symmetric
+    labels = body.bone_labels()
+    p.pose[labels.index("upperleg01.L")] = [-0.7, 0.0, 0.0]
+    p.pose[labels.index("lowerleg01.L")] = [0.6, 0.0, 0.0]
+    p.pose[labels.index("upperarm01.R")] = [0.0, 0.6, 0.0]
+    truth = p.vertices(canonical=True)
+    scan = SimpleNamespace(points=truth[::3], normals=geometry.vertex_normals(truth, body.faces())[::3])
+    opts = anny_fit.FitOptions(scan_rounds=4)
+    backwards = hybrid.limb_move(p, hybrid.FLIP, opts, Deadline())  # the wrong facing, on the true skeleton
+    backwards = anny_fit.refine_to_scan(backwards, scan.points, None, None, opts, Deadline(), scan.normals)
+    s_back = fit_score(backwards.vertices(canonical=True), scan.points)
+    fixed, score, kept = hybrid.repair_limbs(backwards, s_back, scan, opts, Deadline(), stages=((hybrid.FLIP,),), passes=2)
+    err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1).mean()
+    assert kept == [hybrid.FLIP] and score < 0.7 * s_back, (kept, score, s_back)
+    assert err(fixed) < 0.3 * err(backwards), (err(fixed), err(backwards), score, s_back)
+    assert (body.mirror_bones()[body.mirror_bones()] == np.arange(len(labels))).all()
+    assert labels[body.mirror_bones()[labels.index("upperleg01.L")]] == "upperleg01.R"
+
+
 def test_head_repair_on_a_single_view():
     """A body fitted with its head turned (as it often is on a single view seen from behind, where
     LVD is weakest) has its head put back at rest and refined on the visible side alone: it

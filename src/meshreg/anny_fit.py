@@ -111,6 +111,12 @@ class _Problem:
         off = None if self.offsets is None else self.offsets[None]
         return forward(self.phenotype()[None], self.pose[None], self.rot[None], self.trans[None], off, rest, self.sub)[0]
 
+    def joints(self, rest=None):
+        """(J, 3) the posed bone heads."""
+        from meshreg.anny_params import posed_joints
+
+        return posed_joints(self.phenotype()[None], self.pose[None], self.rot[None], self.trans[None], rest)[0]
+
     def prior(self):
         o = self.opts
         excess = torch.relu(self.lo - self.pose) + torch.relu(self.pose - self.hi)
@@ -125,8 +131,9 @@ class _Problem:
         return AnnyParams(self.phenotype().detach().numpy().copy(), pose, self.rot.detach().numpy().copy(),
                           self.trans.detach().numpy().copy(), self.full_offsets, self.frame, {**self.info, **(info or {})})
 
-    def run(self, loss_fn, variables, bones, iters):
-        """L-BFGS on ``variables`` (names), the pose restricted to ``bones`` (indices); returns the last loss."""
+    def run(self, loss_fn, variables, bones, iters, of=None):
+        """L-BFGS on ``variables`` (names), the pose restricted to ``bones`` (indices), of ``loss_fn``
+        applied to ``of(rest)`` (default :meth:`body`); returns the last loss."""
         mask = torch.zeros(self.pose.shape[0], 1, dtype=torch.float64)
         if bones is not None and len(bones):
             mask[bones] = 1.0
@@ -150,7 +157,7 @@ class _Problem:
 
         def closure():
             opt.zero_grad()
-            loss = loss_fn(self.body(rest if linear is None else linear(self.phenotype()[None]))) + self.prior()
+            loss = loss_fn((of or self.body)(rest if linear is None else linear(self.phenotype()[None]))) + self.prior()
             loss.backward()
             if self.pose.grad is not None:
                 self.pose.grad.mul_(mask)
@@ -372,6 +379,23 @@ def fit_correspondences(target: np.ndarray, weights: np.ndarray | None = None, o
             "median_distance_m": float(np.median(d[w > 0.05])) if (w > 0.05).any() else float("nan")}
     out.info["fit"] = info
     return out
+
+
+def fit_joints(params: AnnyParams, target: np.ndarray, opts: FitOptions | None = None, iters: int = 60,
+               deadline: Deadline | None = None) -> AnnyParams:
+    """Pose and placement of ``params`` fitted to target bone heads (J, 3), canonical metres, in
+    Anny's bone order (the phenotype held; the pose priors as in :func:`fit_correspondences`):
+    two L-BFGS runs of ``iters``. A skeleton leaves each bone's twist about its own axis to the
+    priors, which hold it near rest."""
+    opts = opts or FitOptions()
+    (deadline or Deadline()).check("the Anny fit (joints)")
+    prob = _Problem(params, opts)
+    tgt = torch.as_tensor(np.asarray(target, np.float64))
+    everything = np.arange(1, prob.pose.shape[0])
+    loss = lambda j: (j - tgt).square().sum(-1).mean()
+    for _ in range(2):
+        prob.run(loss, ["rot", "trans", "pose"], everything, iters, of=prob.joints)
+    return prob.params()
 
 
 def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.ndarray | None = None,

@@ -290,6 +290,18 @@ def forward(phenotype, pose, rotation, translation, offsets=None, rest: dict | N
     return out
 
 
+def posed_joints(phenotype, pose, rotation, translation, rest: dict | None = None) -> torch.Tensor:
+    """Differentiable posed bone heads: (B, 6), (B, J, 3), (B, 3), (B, 3) -> (B, J, 3) metres (the
+    skeleton of :func:`forward`'s body; ``rest`` as there)."""
+    from meshreg import body
+
+    m = body.anny_model()
+    rest = rest_model(phenotype) if rest is None else rest
+    with body._quiet() if not _WARM else contextlib.nullcontext():
+        _, poses = m.get_bone_transforms(pose_matrices(pose, rotation, translation), rest["rest_bone_poses"])
+    return poses[..., :3, 3]
+
+
 @functools.lru_cache(maxsize=8)
 def _subset(key: bytes) -> dict:
     """Anny's per-vertex data restricted to the vertex indices packed in ``key`` (int64 bytes), cached."""

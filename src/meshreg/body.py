@@ -129,6 +129,14 @@ def mirror_vertices() -> np.ndarray:
     return cKDTree(rest).query(rest * np.array([-1.0, 1.0, 1.0]))[1]
 
 
+@functools.lru_cache(maxsize=1)
+def mirror_bones() -> np.ndarray:
+    """(J,) the index of each bone's mirror image (``.L`` <-> ``.R``; a bone on the midline is its own)."""
+    labels = bone_labels()
+    swap = {".L": ".R", ".R": ".L"}
+    return np.array([labels.index(b[:-2] + swap[b[-2:]]) if b[-2:] in swap else i for i, b in enumerate(labels)])
+
+
 @functools.lru_cache(maxsize=2)
 def hand_subset(side: str = "R") -> tuple[np.ndarray, np.ndarray]:
     """The hand of Anny's body mesh: (vertex indices (H,) into the body, faces (F, 3) into them).

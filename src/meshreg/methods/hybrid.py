@@ -76,7 +76,8 @@ def lvd_view(model, points: np.ndarray, tmpl, degrees: float):
     return (v - c) @ rot + c, conf, info
 
 
-SWAPS = ("legs swapped", "arms swapped")  # the repair's first stage
+FLIP = "facing flipped"  # the body facing the other way, its skeleton where the fitted one's is (first pass only)
+SWAPS = (FLIP, "legs swapped", "arms swapped")  # the repair's first stage
 RESETS = ("lower leg.L at rest", "lower leg.R at rest", "forearm.L at rest", "forearm.R at rest")  # its second
 HEAD_RESET = "head at rest"  # the single views' move: the neck and head (and the eyes) at rest
 RESET_TOP = {"lower leg.L at rest": "lowerleg01.L", "lower leg.R at rest": "lowerleg01.R", "forearm.L at rest": "lowerarm01.L",
@@ -95,13 +96,29 @@ def descendants(bone: str) -> np.ndarray:
     return np.array(sorted(out))
 
 
+def facing_turned(params):
+    """The body turned 180 degrees about its own vertical axis through its root, the pose at rest."""
+    import roma
+    import torch
+
+    rot = roma.rotvec_to_rotmat(torch.as_tensor(params.rotation)).numpy() @ np.diag([-1.0, -1.0, 1.0])
+    out = dataclasses.replace(params, pose=np.zeros_like(params.pose), rotation=roma.rotmat_to_rotvec(torch.as_tensor(rot)).numpy())
+    out.translation = params.translation + params.joints(canonical=True)[0] - out.joints(canonical=True)[0]
+    return out
+
+
 def limb_move(params, name: str, opts, deadline):
-    """The body ``params`` changed by one repair move: a swap (the legs', or the arms', vertices (V, 3)
-    sent where their mirror vertices are, the pose restarted from a per-bone Procrustes on those
-    targets so that no local minimum has to be crossed, then fitted), or a bone and every bone below
-    it put back at rest (``RESET_TOP``: a knee or elbow, or with ``HEAD_RESET`` the neck)."""
+    """The body ``params`` changed by one repair move: the facing flipped (``FLIP``: a body facing the
+    other way fitted to the fitted skeleton with left and right exchanged, which is where a
+    front-to-back confusion of LVD puts the true skeleton), a swap (the legs', or the arms', vertices
+    (V, 3) sent where their mirror vertices are, the pose restarted from a per-bone Procrustes on
+    those targets so that no local minimum has to be crossed, then fitted), or a bone and every bone
+    below it put back at rest (``RESET_TOP``: a knee or elbow, or with ``HEAD_RESET`` the neck)."""
     from meshreg import anny_fit, body
 
+    if name == FLIP:
+        target = params.joints(canonical=True)[body.mirror_bones()]
+        return anny_fit.fit_joints(facing_turned(params), target, opts, deadline=deadline)
     if name in SWAPS:
         parts, names = body.vertex_parts(), body.PART_NAMES
         group = ("legs", "feet") if name.startswith("legs") else ("arms", "hands")
@@ -129,18 +146,20 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
 
     quick = dataclasses.replace(opts, scan_rounds=REPAIR_ROUNDS, vertex_subset=REPAIR_VERTICES)
     kept = []
-    for _ in range(passes):
+    for k in range(passes):
         before = len(kept)
         for stage in stages or (SWAPS, RESETS):
             best = None
             for name in stage:
+                if k and name == FLIP:  # flipping back later would undo it
+                    continue
                 deadline.check("the limb repair")
                 moved = anny_fit.refine_to_scan(limb_move(params, name, quick, deadline), target.points, None, None,
                                                 quick, deadline, target.normals)
                 s = fit_score(moved.vertices(canonical=True), target.points)
                 if best is None or s < best[0]:
                     best = (s, moved, name)
-            if best[0] < score:  # better even refined quickly: refine it fully
+            if best is not None and best[0] < score:  # better even refined quickly: refine it fully
                 full = anny_fit.refine_to_scan(best[1], target.points, None, None, opts, deadline, target.normals)
                 s = fit_score(full.vertices(canonical=True), target.points)
                 if s < score:
