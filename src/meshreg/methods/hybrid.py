@@ -11,10 +11,11 @@
    (ICP rounds on the parametric body; on a single-view scan, :func:`one_sidedness`, only points
    whose normals agree are matched).
 4. If the refined body still explains a full scan poorly (``REPAIR_SCORE``), it is repaired
-   (:func:`repair_limbs`): first the legs, or the arms, swapped left for right (LVD's failures on
-   wide poses include crossed limbs), then a lower leg or forearm put back at rest (a knee or
-   elbow bent the wrong way), again while a pass keeps a move; a move that explains the scan
-   better replaces the body. Not on single views, where ``fit_score`` cannot see the unseen side
+   (:func:`repair_limbs`): first the facing flipped (``FLIP``: LVD's gross failures on wide poses
+   put the body front-to-back; measured on 18 wide scans, 464.5 -> 25.2 and 397.1 -> 10.9 mm), or
+   the legs, or the arms, swapped left for right (crossed limbs), then a lower leg or forearm put
+   back at rest (a knee or elbow bent the wrong way), again while a pass keeps a move; a move that
+   explains the scan better replaces the body. Not on single views, where ``fit_score`` cannot see the unseen side
    (measured: a leg swap chosen there went 24.5 -> 179.6 mm); there the one move is the neck and
    head put back at rest (``HEAD_RESET``): LVD is weakest on views from behind, and the fitted
    head turns 30-60 degrees with its errors (measured on 24 single views: 15 better, by up to
@@ -138,9 +139,9 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
     (:func:`limb_move`) is refined on the scan quickly (``REPAIR_ROUNDS`` rounds on ``REPAIR_VERTICES``
     vertices) and the best-explaining one, if better than the body, is refined fully and kept if it
     is still better. The stages run again while a pass keeps a move (``REPAIR_PASSES`` at most: a
-    forearm reset twice measured 42.6 -> 13.5 mm where once gave 42.6). ``stages``: tuples of move
-    names, default (SWAPS, RESETS); ``passes``: at most this many. Returns (params, fit_score, names of
-    the moves kept)."""
+    forearm reset twice measured 42.6 -> 13.5 mm where once gave 42.6; ``FLIP`` runs in the first
+    pass only). ``stages``: tuples of move names, default (SWAPS, RESETS); ``passes``: at most this
+    many. Returns (params, fit_score, names of the moves kept)."""
     from meshreg import anny_fit
     from meshreg.api import fit_score
 
