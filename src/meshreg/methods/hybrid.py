@@ -12,11 +12,11 @@
    whose normals agree are matched).
 4. If the refined body still explains a full scan poorly (``REPAIR_SCORE``), it is repaired
    (:func:`repair_limbs`): first the facing flipped (``FLIP``: LVD's gross failures on wide poses
-   put the body front-to-back; measured on 18 wide scans, 464.5 -> 25.2 and 397.1 -> 10.9 mm), or
-   the legs, or the arms, swapped left for right (crossed limbs), then a lower leg or forearm put
+   put the body front-to-back; measured on 18 wide scans, 464.5 -> 25.2, 397.1 -> 10.9 and 323.4 ->
+   67.8 mm), then the legs, or the arms, swapped left for right (crossed limbs), then a lower leg or forearm put
    back at rest (a knee or elbow bent the wrong way), again while a pass keeps a move; a move that
-   explains the scan better replaces the body. Not on single views, where ``fit_score`` cannot see the unseen side
-   (measured: a leg swap chosen there went 24.5 -> 179.6 mm); there the one move is the neck and
+   explains the scan better replaces the body. Not on single views, where ``fit_score`` cannot see
+   the unseen side (measured: a leg swap chosen there went 24.5 -> 179.6 mm); there the one move is the neck and
    head put back at rest (``HEAD_RESET``): LVD is weakest on views from behind, and the fitted
    head turns 30-60 degrees with its errors (measured on 24 single views: 15 better, by up to
    57 mm, one 2.6 mm worse, mean 42.4 -> 35.8 mm; ``limb_repairs`` in the report names it).
@@ -77,9 +77,10 @@ def lvd_view(model, points: np.ndarray, tmpl, degrees: float):
     return (v - c) @ rot + c, conf, info
 
 
-FLIP = "facing flipped"  # the body facing the other way, its skeleton where the fitted one's is (first pass only)
-SWAPS = (FLIP, "legs swapped", "arms swapped")  # the repair's first stage
-RESETS = ("lower leg.L at rest", "lower leg.R at rest", "forearm.L at rest", "forearm.R at rest")  # its second
+FLIP = "facing flipped"  # the repair's first stage (first pass only): the body facing the other way on the fitted skeleton
+SWAPS = ("legs swapped", "arms swapped")  # its second
+RESETS = ("lower leg.L at rest", "lower leg.R at rest", "forearm.L at rest", "forearm.R at rest")  # its third
+STAGES = ((FLIP,), SWAPS, RESETS)
 HEAD_RESET = "head at rest"  # the single views' move: the neck and head (and the eyes) at rest
 RESET_TOP = {"lower leg.L at rest": "lowerleg01.L", "lower leg.R at rest": "lowerleg01.R", "forearm.L at rest": "lowerarm01.L",
              "forearm.R at rest": "lowerarm01.R", HEAD_RESET: "neck01"}  # reset move -> the top bone it puts at rest
@@ -140,8 +141,9 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
     vertices) and the best-explaining one, if better than the body, is refined fully and kept if it
     is still better. The stages run again while a pass keeps a move (``REPAIR_PASSES`` at most: a
     forearm reset twice measured 42.6 -> 13.5 mm where once gave 42.6; ``FLIP`` runs in the first
-    pass only). ``stages``: tuples of move names, default (SWAPS, RESETS); ``passes``: at most this
-    many. Returns (params, fit_score, names of the moves kept)."""
+    pass only; its own stage, since on a dev scan a leg swap that ranked better led to 323 mm where
+    the flip led to 67.8). ``stages``: tuples of move names, default ``STAGES``; ``passes``: at most
+    this many. Returns (params, fit_score, names of the moves kept)."""
     from meshreg import anny_fit
     from meshreg.api import fit_score
 
@@ -149,7 +151,7 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
     kept = []
     for k in range(passes):
         before = len(kept)
-        for stage in stages or (SWAPS, RESETS):
+        for stage in stages or STAGES:
             best = None
             for name in stage:
                 if k and name == FLIP:  # flipping back later would undo it
@@ -230,7 +232,7 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
         t = time.perf_counter()
         if progress and not partial:
             print(f"hybrid: the fitted body explains the scan poorly (fit score {body_score * 1000:.1f} mm): "
-                  "repairing its limbs (up to ~45 s) ...", file=sys.stderr, flush=True)
+                  "repairing its limbs (up to ~1 min) ...", file=sys.stderr, flush=True)
         moves = {"stages": ((HEAD_RESET,),), "passes": 1} if partial else {}
         params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, **moves)
         body_v = params.vertices(canonical=True)
