@@ -55,6 +55,35 @@ def test_output_in_scan_units_and_frame():
     np.testing.assert_allclose(other.vertices / 1000 @ r, base.vertices, atol=2e-3)
 
 
+def test_up_candidates_doubt_only_a_body_lying_along_x_or_y():
+    """A standing body read z-up raises no doubt (any pose, facing or view); the same body in a
+    y-up file read z-up makes y (both signs) a candidate."""
+    from meshreg.prepare import up_candidates, up_rotation
+    from meshreg.synth import SynthOptions, body_case
+
+    for seed, (w, kind) in enumerate([(0.0, "points"), (1.0, "points"), (0.35, "partial")]):
+        pts = body_case(40 + seed, SynthOptions(kind=kind, wideness=w, yaw_deg=None, n_points=5000)).scan.points
+        assert up_candidates(pts) == [], seed
+        assert {"y", "-y"} <= set(up_candidates(pts @ up_rotation("y"))), seed  # the same body, y up
+
+
+def test_up_auto_registers_a_y_up_body(anny):
+    """With the default up="auto", a body scan in a y-up millimetre file is registered as if --up y
+    had been given: the report says which axes were tried, and the fit is in the file's frame."""
+    from meshreg import metrics
+    from meshreg.prepare import up_rotation
+    from meshreg.synth import SynthOptions, body_case
+
+    case = body_case(71, SynthOptions(kind="points", wideness=0.35, yaw_deg=None, noise_mm=3.0, n_points=8000))
+    to_file = up_rotation("y").T * 1000.0  # canonical z-up metres -> a y-up mm file
+    reg = register(Scan(points=case.scan.points @ to_file.T))
+    check = reg.info["up_check"]
+    assert reg.info["up"] == "y" and check["chosen"] == "y", check
+    assert check["start_scores_mm"]["y"] < 0.7 * min(v for k, v in check["start_scores_mm"].items() if k != "y"), check
+    v2v = metrics.v2v(reg.vertices, case.gt @ to_file.T, 0.001)["v2v_mean_mm"]  # mm -> m
+    assert v2v < 30.0, v2v  # measured 9 mm on such a scan with --up y
+
+
 def _run(*args, **kw):
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
     return subprocess.run([sys.executable, "-m", "meshreg.cli", *args], capture_output=True, text=True, env=env, **kw)

@@ -21,7 +21,7 @@ def register(
     method: str | None = None,
     landmarks=None,
     units: str = "auto",
-    up: str = "z",
+    up: str = "auto",
     options=None,
     progress: bool = False,
     seed: int = 0,
@@ -33,6 +33,10 @@ def register(
     :mod:`meshreg.methods.hybrid`); default hybrid for the Anny templates (body and hand) and nicp
     for any other.
     scan: a :class:`Scan` or a file path. template: ``"anny"``, a mesh path or a Template.
+    up: the scan's up axis (z, y, x, -z, -y, -x), or ``auto``: z, unless the scan (with the Anny body
+    template) is clearly longer along a horizontal axis, in which case each candidate axis is tried
+    (LVD and Anny's fit, :func:`meshreg.methods.hybrid.start_score`) and the best-explaining one is
+    used (``up_check`` in the report).
     landmarks: a JSON path, or (idx (L,), points (L, 3)) in the scan's units and frame.
     options: method options (:class:`~meshreg.methods.nicp.NicpOptions` for ``nicp``).
     max_seconds: stop with a :class:`MeshregError` once this wall time is spent.
@@ -67,6 +71,14 @@ def _register(scan, template, method, landmarks, units, up, options, progress, s
     target = prepare.prepare_target(scan, frame, remove_floor=is_anny, rng=np.random.default_rng(seed))
     timings["prepare"] = time.perf_counter() - t
     deadline.check("scan preparation")
+    up_check = None
+    if up == "auto" and tmpl.name == "anny":
+        frame, target, up_check = _resolve_up(scan, frame, target, tmpl, units, seed, deadline, timings)
+
+    def done(reg):
+        if up_check is not None:
+            reg.info["up_check"] = up_check
+        return reg, target, frame
 
     lm = None
     if landmarks is not None:
@@ -82,8 +94,8 @@ def _register(scan, template, method, landmarks, units, up, options, progress, s
         method = "hybrid" if tmpl.name in ("anny", "anny-hand") else "nicp"
     if method == "nicp":
         fit = _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings)
-        return _finish(scan, frame, fit["template"], target, *fit["result"], method, fit["history"], timings,
-                       opts.as_dict(), fit["align"], t0, lm), target, frame
+        return done(_finish(scan, frame, fit["template"], target, *fit["result"], method, fit["history"], timings,
+                       opts.as_dict(), fit["align"], t0, lm))
 
     if tmpl.name not in ("anny", "anny-hand"):
         raise MeshregError(f"--method {method} is trained for the anny and anny-hand templates; use --method nicp with other templates")
@@ -97,15 +109,39 @@ def _register(scan, template, method, landmarks, units, up, options, progress, s
         lvd_verts, lvd_conf, lvd_info = predict(model, target.points, tmpl)
         timings["lvd"] = time.perf_counter() - t
         deadline.check("LVD")
-        return _finish(scan, frame, tmpl, target, lvd_verts, lvd_conf, None, method,
+        return done(_finish(scan, frame, tmpl, target, lvd_verts, lvd_conf, None, method,
                        [{"lvd_mean_step": m} for m in lvd_info["mean_step"]], timings, {"lvd": model.cfg.as_dict()},
-                       {"lvd": lvd_info}, t0, lm), target, frame
+                       {"lvd": lvd_info}, t0, lm))
     from meshreg.methods import hybrid
 
     run = hybrid.run if tmpl.name == "anny" else hybrid.run_hand
     fit = run(tmpl, target, model, opts, lm, seed, progress, deadline, timings)
-    return _finish(scan, frame, fit["template"], target, *fit["result"], method, fit["history"], timings,
-                   {**opts.as_dict(), "lvd": model.cfg.as_dict()}, fit["align"], t0, fit["landmarks"]), target, frame
+    return done(_finish(scan, frame, fit["template"], target, *fit["result"], method, fit["history"], timings,
+                   {**opts.as_dict(), "lvd": model.cfg.as_dict()}, fit["align"], t0, fit["landmarks"]))
+
+
+def _resolve_up(scan, frame, target, tmpl, units, seed, deadline, timings):
+    """``up="auto"`` on the Anny body: (frame, target, report entry or None). The z-up target is kept
+    unless :func:`prepare.up_candidates` doubts it; then z and each candidate are scored (LVD's first
+    view explained by Anny, ~2 s each) and the target is prepared again in the best one's frame."""
+    cands = prepare.up_candidates(target.points)
+    if not cands:
+        return frame, target, None
+    from meshreg.methods import hybrid
+    from meshreg.methods.lvd.infer import load_model
+
+    t = time.perf_counter()
+    model = load_model(template=tmpl.name)
+    scores = {}
+    for up in ["z"] + cands:
+        deadline.check("testing the up axis")
+        scores[up] = round(1000 * hybrid.start_score(model, target.points @ prepare.up_rotation(up).T, tmpl), 1)
+    best = min(scores, key=scores.get)
+    if best != "z":
+        frame = prepare.make_frame(scan, units, best, expected_size_m=tmpl.size)
+        target = prepare.prepare_target(scan, frame, remove_floor=True, rng=np.random.default_rng(seed))
+    timings["up_check"] = time.perf_counter() - t
+    return frame, target, {"chosen": best, "start_scores_mm": scores}
 
 
 def _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings, prefix=""):

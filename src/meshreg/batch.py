@@ -75,7 +75,7 @@ class Worker:
 
 
 def run_batch(in_dir, out_dir, method=None, template="anny", workers: int = 2, address: str | None = None,
-              units="auto", up="z", max_seconds=None, progress: bool = True, html: bool = False) -> dict:
+              units="auto", up="auto", max_seconds=None, progress: bool = True, html: bool = False) -> dict:
     """Register every scan of ``in_dir`` into ``out_dir`` on Ray; returns the summary dict."""
     import ray
 

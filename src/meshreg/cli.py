@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+UP_CHOICES = ("auto", "z", "y", "x", "-z", "-y", "-x")  # meshreg.prepare.UP_CHOICES (not imported: --help stays fast)
+
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit 2
@@ -35,7 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--png", help="picture of the fit coloured by confidence")
     r.add_argument("--html", help="offline 3D report: scan, fit coloured by confidence, correspondence lines")
     r.add_argument("--units", default="auto", choices=["auto", "m", "cm", "mm"])
-    r.add_argument("--up", default="z", choices=["z", "y", "x", "-z", "-y", "-x"])
+    r.add_argument("--up", default="auto", choices=UP_CHOICES, help="the scan's up axis; auto (default): z unless the scan "
+                   "is clearly longer along x or y, then whichever explains it best")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--max-seconds", type=float, default=None, help="stop cleanly (exit 2, nothing written) after this wall time")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -48,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--workers", type=int, default=2, help="Ray workers (one CPU each); default 2")
     bt.add_argument("--address", default=None, help="an existing Ray cluster (default: a local Ray runtime)")
     bt.add_argument("--units", default="auto", choices=["auto", "m", "cm", "mm"])
-    bt.add_argument("--up", default="z", choices=["z", "y", "x", "-z", "-y", "-x"])
+    bt.add_argument("--up", default="auto", choices=UP_CHOICES, help="as for register")
     bt.add_argument("--max-seconds", type=float, default=None, help="per scan: a slower scan is recorded as failed")
     bt.add_argument("--html", action="store_true", help="also an offline 3D report NAME.html per scan")
     bt.add_argument("-q", "--quiet", action="store_true")
@@ -61,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--method", default=None, choices=["nicp", "lvd", "hybrid"], help="registration method for a raw scan")
     f.add_argument("--png", help="picture of the fitted body coloured by its distance to the input")
     f.add_argument("--units", default="auto", choices=["auto", "m", "cm", "mm"])
-    f.add_argument("--up", default="z", choices=["z", "y", "x", "-z", "-y", "-x"])
+    f.add_argument("--up", default="auto", choices=UP_CHOICES, help="as for register (a registration in Anny's topology: auto is z)")
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--max-seconds", type=float, default=None, help="stop cleanly (exit 2, nothing written) after this wall time")
     f.add_argument("-q", "--quiet", action="store_true")

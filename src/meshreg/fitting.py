@@ -24,7 +24,7 @@ def is_anny_registration(scan: Scan) -> bool:
         scan.faces.shape == body.faces().shape and bool((scan.faces == body.faces()).all())
 
 
-def fit(source: Scan | str, offsets: bool = False, units: str = "auto", up: str = "z", method: str | None = None,
+def fit(source: Scan | str, offsets: bool = False, units: str = "auto", up: str = "auto", method: str | None = None,
         options=None, seed: int = 0, max_seconds: float | None = None, progress: bool = False) -> AnnyParams:
     """Fit Anny's pose and phenotype (and ``offsets``: Anny+D) to a registration or a raw scan.
 

@@ -173,6 +173,17 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
     return params, score, kept
 
 
+def start_score(model, points: np.ndarray, tmpl) -> float:
+    """How well LVD's first view, explained by Anny (steps 1-2), fits points (N, 3): ``fit_score``
+    (m). Used to test a scan's up axis (:func:`meshreg.api.register`, ``up="auto"``)."""
+    from meshreg import anny_fit
+    from meshreg.api import fit_score
+
+    v, conf, _ = lvd_view(model, points, tmpl, 0.0)
+    params = anny_fit.fit_correspondences(v, conf, anny_fit.FitOptions(iters=FIT_ITERS))
+    return fit_score(params.vertices(canonical=True), points)
+
+
 def max_limb_deg(params) -> float:
     """The largest rotation (degrees) of a fitted body's limb joints (the bones with joint limits)."""
     from meshreg import anny_fit
