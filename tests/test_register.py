@@ -65,6 +65,7 @@ def test_up_candidates_doubt_only_a_body_lying_along_x_or_y():
         pts = body_case(40 + seed, SynthOptions(kind=kind, wideness=w, yaw_deg=None, n_points=5000)).scan.points
         assert up_candidates(pts) == [], seed
         assert {"y", "-y"} <= set(up_candidates(pts @ up_rotation("y"))), seed  # the same body, y up
+        assert {"x", "-x"} <= set(up_candidates(pts @ up_rotation("x"))), seed  # and x up
 
 
 def test_up_auto_registers_a_y_up_body(anny):

@@ -17,7 +17,7 @@ from meshreg.scan import Scan
 UNIT_SCALE = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 UP_AXES = ("z", "y", "x", "-z", "-y", "-x")
 UP_CHOICES = ("auto",) + UP_AXES
-UP_RATIO = 1.2  # a horizontal axis this much longer than z makes the scan's up axis doubtful (see up_candidates)
+UP_RATIO = 0.95  # a horizontal axis at least this long relative to z makes the scan's up axis doubtful (see up_candidates)
 
 
 @dataclasses.dataclass
@@ -74,10 +74,11 @@ def up_rotation(up: str) -> np.ndarray:
 
 def up_candidates(points: np.ndarray, ratio: float = UP_RATIO) -> list[str]:
     """Up axes worth testing besides z for a cleaned body scan (N, 3) read z-up: both signs of each
-    horizontal axis along which it is ``ratio`` times longer than along z (1st-99th percentile
-    extents). A standing body is longest along its up axis: measured on 120 synthetic bodies (rest to
-    the widest poses, any facing, full and single-view scans), z 1.09-2.0x the longer horizontal axis;
-    a y-up file of one is 0.3-0.9x."""
+    horizontal axis along which it is at least ``ratio`` times as long as along z (1st-99th
+    percentile extents). A standing body is longest along its up axis: on 200 synthetic bodies (rest
+    to the widest poses, any facing, full and single-view scans) z-up, 3 raise a doubt (the widest
+    poses: the check costs time there, and z wins it); the same bodies in x- or y-up files, 399 of
+    400 do."""
     lo, hi = np.percentile(np.asarray(points, np.float64), [1, 99], axis=0)
     ext = hi - lo
     return [a for i, name in ((0, "x"), (1, "y")) if ext[i] > ratio * ext[2] for a in (name, "-" + name)]
