@@ -120,10 +120,15 @@ def _register(scan, template, method, landmarks, units, up, options, progress, s
                    {**opts.as_dict(), "lvd": model.cfg.as_dict()}, fit["align"], t0, fit["landmarks"]))
 
 
+UP_SWITCH = 0.6  # up="auto" leaves z only for an axis whose start score is below this fraction of z's
+
+
 def _resolve_up(scan, frame, target, tmpl, units, seed, deadline, timings):
     """``up="auto"`` on the Anny body: (frame, target, report entry or None). The z-up target is kept
     unless :func:`prepare.up_candidates` doubts it; then z and each candidate are scored (LVD's first
-    view explained by Anny, ~2 s each) and the target is prepared again in the best one's frame."""
+    view explained by Anny, ~2 s each) and, if the best scores below ``UP_SWITCH`` times z's, the
+    target is prepared again in its frame. Measured: 6 x- and y-up files found (the true axis 0.08-0.56
+    times z's score); a z-up single view of the widest pose, doubted, scored 0.67 (z: 177 mm, y: 459)."""
     cands = prepare.up_candidates(target.points)
     if not cands:
         return frame, target, None
@@ -137,6 +142,8 @@ def _resolve_up(scan, frame, target, tmpl, units, seed, deadline, timings):
         deadline.check("testing the up axis")
         scores[up] = round(1000 * hybrid.start_score(model, target.points @ prepare.up_rotation(up).T, tmpl), 1)
     best = min(scores, key=scores.get)
+    if scores[best] > UP_SWITCH * scores["z"]:  # not clearly better: a wide pose seen once explains badly either way
+        best = "z"
     if best != "z":
         frame = prepare.make_frame(scan, units, best, expected_size_m=tmpl.size)
         target = prepare.prepare_target(scan, frame, remove_floor=True, rng=np.random.default_rng(seed))
