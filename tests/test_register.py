@@ -58,8 +58,11 @@ def test_output_in_scan_units_and_frame():
 def test_up_candidates_doubt_only_a_body_lying_along_x_or_y():
     """A standing body read z-up raises no doubt (any pose, facing or view); the same body in a
     y-up file read z-up makes y (both signs) a candidate."""
+    from meshreg import cli, prepare
     from meshreg.prepare import up_candidates, up_rotation
     from meshreg.synth import SynthOptions, body_case
+
+    assert cli.UP_CHOICES == prepare.UP_CHOICES
 
     for seed, (w, kind) in enumerate([(0.0, "points"), (1.0, "points"), (0.35, "partial")]):
         pts = body_case(40 + seed, SynthOptions(kind=kind, wideness=w, yaw_deg=None, n_points=5000)).scan.points

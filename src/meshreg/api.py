@@ -1,6 +1,7 @@
 """The Python API: ``register(scan, ...) -> Registration``. The CLI calls exactly this."""
 from __future__ import annotations
 
+import sys
 import time
 
 import numpy as np
@@ -34,9 +35,9 @@ def register(
     for any other.
     scan: a :class:`Scan` or a file path. template: ``"anny"``, a mesh path or a Template.
     up: the scan's up axis (z, y, x, -z, -y, -x), or ``auto``: z, unless the scan (with the Anny body
-    template) is clearly longer along a horizontal axis, in which case each candidate axis is tried
-    (LVD and Anny's fit, :func:`meshreg.methods.hybrid.start_score`) and the best-explaining one is
-    used (``up_check`` in the report).
+    template) is about as long along a horizontal axis as along z, in which case those axes are
+    tried (LVD and Anny's fit, :func:`meshreg.methods.hybrid.start_score`) and one that explains the
+    scan clearly better is used (``up_check`` in the report; :func:`_resolve_up`).
     landmarks: a JSON path, or (idx (L,), points (L, 3)) in the scan's units and frame.
     options: method options (:class:`~meshreg.methods.nicp.NicpOptions` for ``nicp``).
     max_seconds: stop with a :class:`MeshregError` once this wall time is spent.
@@ -73,7 +74,7 @@ def _register(scan, template, method, landmarks, units, up, options, progress, s
     deadline.check("scan preparation")
     up_check = None
     if up == "auto" and tmpl.name == "anny":
-        frame, target, up_check = _resolve_up(scan, frame, target, tmpl, units, seed, deadline, timings)
+        frame, target, up_check = _resolve_up(scan, frame, target, tmpl, units, seed, deadline, timings, progress)
 
     def done(reg):
         if up_check is not None:
@@ -123,7 +124,7 @@ def _register(scan, template, method, landmarks, units, up, options, progress, s
 UP_SWITCH = 0.6  # up="auto" leaves z only for an axis whose start score is below this fraction of z's
 
 
-def _resolve_up(scan, frame, target, tmpl, units, seed, deadline, timings):
+def _resolve_up(scan, frame, target, tmpl, units, seed, deadline, timings, progress=False):
     """``up="auto"`` on the Anny body: (frame, target, report entry or None). The z-up target is kept
     unless :func:`prepare.up_candidates` doubts it; then z and each candidate are scored (LVD's first
     view explained by Anny, ~2 s each) and, if the best scores below ``UP_SWITCH`` times z's, the
@@ -135,6 +136,9 @@ def _resolve_up(scan, frame, target, tmpl, units, seed, deadline, timings):
     from meshreg.methods import hybrid
     from meshreg.methods.lvd.infer import load_model
 
+    if progress:
+        print(f"the scan is about as long horizontally as along z: testing up = z, {', '.join(cands)} (~2 s each; "
+              "--up skips this) ...", file=sys.stderr, flush=True)
     t = time.perf_counter()
     model = load_model(template=tmpl.name)
     scores = {}

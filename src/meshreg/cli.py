@@ -38,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--html", help="offline 3D report: scan, fit coloured by confidence, correspondence lines")
     r.add_argument("--units", default="auto", choices=["auto", "m", "cm", "mm"])
     r.add_argument("--up", default="auto", choices=UP_CHOICES, help="the scan's up axis; auto (default): z unless the scan "
-                   "is clearly longer along x or y, then whichever explains it best")
+                   "is about as long along x or y, then whichever explains it clearly best")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--max-seconds", type=float, default=None, help="stop cleanly (exit 2, nothing written) after this wall time")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
