@@ -368,7 +368,7 @@ def cmd_fit(args) -> int:
         from meshreg.render import render_views
 
         d = params.info["distance_to_input_mm"]
-        render_views(args.png, verts @ up_rotation(args.up).T, body.faces(), params.residual_mm, vmax=30.0,
+        render_views(args.png, verts @ up_rotation(params.frame["up"]).T, body.faces(), params.residual_mm, vmax=30.0,
                      label="distance to input (mm)", title=f"meshreg fit: mean {d['mean']:.1f} mm", forbid=(args.source,))
     save_params(params, args.out)
     if not args.quiet:
