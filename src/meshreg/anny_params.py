@@ -75,12 +75,8 @@ class AnnyParams:
 
     def joints(self, canonical: bool = False) -> np.ndarray:
         """(J, 3) posed bone heads (the skeleton, in Anny's bone order), in the input's units and frame."""
-        from meshreg import body
-
-        ph, pose, rot, tr, _ = self.tensors(with_offsets=False)
-        with torch.no_grad(), body._quiet():
-            out = body.anny_model()(pose_parameters=pose_matrices(pose, rot, tr), phenotype_kwargs=ph)
-        j = out["bone_poses"][0, :, :3, 3].numpy()
+        with torch.no_grad():
+            j = posed_joints(*self.tensors(with_offsets=False)[:4])[0].numpy()
         return j if canonical else self.to_frame().to_scan(j)
 
     def measurements(self) -> dict:
@@ -271,10 +267,9 @@ def forward(phenotype, pose, rotation, translation, offsets=None, rest: dict | N
     rest_v = rest["rest_vertices"].expand(b, -1, -1)
     if offsets is not None:
         rest_v = rest_v + offsets.to(m.dtype)
-    mats = pose_matrices(pose, rotation, translation)
+    transforms, _ = _bone_transforms(pose, rotation, translation, rest)
     quiet = body._quiet() if not _WARM else contextlib.nullcontext()  # warp prints on its first call
     with quiet:
-        transforms, _ = m.get_bone_transforms(mats, rest["rest_bone_poses"])
         if vertices is None:
             out = m.get_skinned_vertices(rest_v, transforms)
         else:
@@ -293,13 +288,16 @@ def forward(phenotype, pose, rotation, translation, offsets=None, rest: dict | N
 def posed_joints(phenotype, pose, rotation, translation, rest: dict | None = None) -> torch.Tensor:
     """Differentiable posed bone heads: (B, 6), (B, J, 3), (B, 3), (B, 3) -> (B, J, 3) metres (the
     skeleton of :func:`forward`'s body; ``rest`` as there)."""
+    _, poses = _bone_transforms(pose, rotation, translation, rest_model(phenotype) if rest is None else rest)
+    return poses[..., :3, 3]
+
+
+def _bone_transforms(pose, rotation, translation, rest: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """Anny's kinematics: (skinning transforms, posed bone poses), each (B, J, 4, 4), for the pose
+    and placement of :func:`forward` on ``rest`` (:func:`rest_model`)."""
     from meshreg import body
 
-    m = body.anny_model()
-    rest = rest_model(phenotype) if rest is None else rest
-    with body._quiet() if not _WARM else contextlib.nullcontext():
-        _, poses = m.get_bone_transforms(pose_matrices(pose, rotation, translation), rest["rest_bone_poses"])
-    return poses[..., :3, 3]
+    return body.anny_model().get_bone_transforms(pose_matrices(pose, rotation, translation), rest["rest_bone_poses"])
 
 
 @functools.lru_cache(maxsize=8)
