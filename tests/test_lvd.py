@@ -290,6 +290,32 @@ def test_head_repair_on_a_single_view():
     assert err(fixed) < 0.3 * err(turned), (err(fixed), err(turned))
 
 
+def test_single_view_refinement_keeps_the_truth():
+    """Refined on a single view seen from behind, starting at the truth, the body stays there: only
+    the vertices its camera could see are matched to the scan (matching the occluded ones pulled them
+    onto whatever hides them, and the body drifted 12-31 mm away on dev views). The single-view score
+    ranks the truth above the same body with its head turned."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from meshreg import anny_fit, body, geometry
+    from meshreg.api import view_score
+    from meshreg.synth import body_case, SynthOptions
+
+    case = body_case(6032, SynthOptions(kind="partial", wideness=0.35, yaw_deg=None, noise_mm=3.0, n_points=20_000))
+    truth = anny_fit.fit_correspondences(case.gt, None, anny_fit.FitOptions())  # the case's own parameters
+    scan = SimpleNamespace(points=case.scan.points, normals=case.scan.normals)
+    err = lambda params: np.linalg.norm(params.vertices(canonical=True) - case.gt, axis=1).mean()
+    assert err(truth) < 0.003
+    refined = anny_fit.refine_to_scan(truth, scan.points, None, None, anny_fit.FitOptions(scan_normal_match=True),
+                                      normals=scan.normals)
+    assert err(refined) < 0.005, err(refined)  # 2.3 mm; before, 8.2
+    turned = dataclasses.replace(truth, pose=truth.pose.copy())
+    turned.pose[body.bone_labels().index("neck01"), 2] += 0.6
+    score = lambda params: view_score(params.vertices(canonical=True), body.faces(), scan.points, scan.normals)
+    assert score(truth) < score(turned), (score(truth), score(turned))
+
+
 def test_repair_moves():
     """A reset move puts the knee and everything below it at rest and nothing else; the bone
     tree's descendants are the limb's."""

@@ -61,3 +61,19 @@ def test_families():
     assert len(mv) > 100 and mf.shape[1] == 3
     c = synth.ellipsoid_case(0)
     assert c.gt.shape == v.shape
+
+
+def test_visible_from_is_a_z_buffer():
+    """Of two spheres one behind the other, the camera sees the near one's facing half (all but
+    its grazing rim) and nothing of the far one's; the view need not be horizontal."""
+    from meshreg import geometry
+
+    rng = np.random.default_rng(0)
+    n = rng.normal(size=(4000, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    for view in (np.array([1.0, 0.0, 0.0]), np.array([0.6, 0.0, 0.8])):
+        pts = np.vstack([n * 0.1 + 0.5 * view, n * 0.1 - 0.5 * view])  # near sphere first
+        seen = geometry.visible_from(pts, np.vstack([n, n]), view, *geometry.view_axes(view), 0.01)
+        near, far = seen[:4000], seen[4000:]
+        assert not far.any()
+        assert near[n @ view > 0.5].all() and not near[n @ view < 0].any()

@@ -407,7 +407,12 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     vertices to their nearest scan points within 5 cm (point to plane along the scan's
     ``normals`` (N, 3) when given; unseen parts of a partial scan stay unmatched; with
     ``opts.scan_normal_match`` both matchings skip pairs whose normals disagree), then runs
-    L-BFGS on pose, phenotype and placement. ``correspondences`` (V, 3) with ``weights`` (V,)
+    L-BFGS on pose, phenotype and placement. With ``opts.scan_normal_match`` (a single view) only body
+    vertices the scan's camera could have seen are matched to the scan: those facing the mean of the
+    scan's normals and unoccluded along it (:func:`meshreg.geometry.visible_from`, ``VIEW_PIXEL``
+    cells); otherwise the occluded parts of the body are pulled onto whatever occludes them (measured
+    on 4 single views from behind: refined from the truth, the body drifted 12-31 mm V2V away, the
+    head turning up to 33 degrees; now 3-13 mm). ``correspondences`` (V, 3) with ``weights`` (V,)
     (a registration's or LVD's) pull the body at first and fade out over ``scan_corr_rounds``.
     Measured on 6 held-out scans from an LVD start: 4 rounds point to point 19.8 mm after NICP,
     12 rounds point to plane 10.5 mm.
@@ -425,6 +430,9 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     p_t = torch.as_tensor(pts)
     n_t = None if normals is None else torch.as_tensor(normals[pick])
     tree = cKDTree(pts)
+    if n_t is not None and opts.scan_normal_match:
+        view = normals[pick].mean(axis=0)
+        view_axes = (view / np.linalg.norm(view), *geometry.view_axes(view))
     everything = np.arange(1, prob.pose.shape[0])
     corr = None if correspondences is None else (torch.as_tensor(correspondences), torch.as_tensor(
         np.ones(len(correspondences)) if weights is None else weights))
@@ -435,13 +443,17 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     for r in range(opts.scan_rounds):
         deadline.check("the Anny fit (scan refinement)")
         match_normals = n_t is not None and opts.scan_normal_match
-        if match_normals and sub is not None:  # the normals need the whole body
-            full = prob.params().vertices(canonical=True)
-            v, vn = full[sub], geometry.vertex_normals(full, faces)[sub]
+        if match_normals:  # the normals and what the camera sees need the whole body
+            full = prob.params().vertices(canonical=True) if sub is not None else None
+            with torch.no_grad():
+                full = prob.body().numpy() if full is None else full
+            full_n = geometry.vertex_normals(full, faces)
+            seen_body = geometry.visible_from(full, full_n, *view_axes, VIEW_PIXEL)
+            v, vn, seen_body = (full, full_n, seen_body) if sub is None else (full[sub], full_n[sub], seen_body[sub])
         else:
             with torch.no_grad():
                 v = prob.body().numpy()
-            vn = geometry.vertex_normals(v, faces) if match_normals else None
+            vn = None
         if not match_normals:
             d_v, near_v = cKDTree(v).query(pts, workers=2)  # scan -> body
             d_b, near_p = tree.query(v, workers=2)  # body -> scan
@@ -449,6 +461,8 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
             d_v, near_v = _compatible(cKDTree(v), pts, normals[pick], vn)
             d_b, near_p = _compatible(tree, v, vn, normals[pick])
         ok = d_b < 0.05
+        if match_normals:
+            ok &= seen_body
         seen = torch.as_tensor(np.flatnonzero(np.isfinite(d_v)))
         nv, npt = torch.as_tensor(near_v[seen.numpy()]), torch.as_tensor(near_p[ok])
         ok_t = torch.as_tensor(np.flatnonzero(ok))
@@ -472,6 +486,9 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     out = prob.params()
     out.info["scan_refinement"] = history
     return out
+
+
+VIEW_PIXEL = 0.015  # metres: the cell of the single-view visibility test (Anny's vertices are 1-2 cm apart)
 
 
 def _compatible(tree: cKDTree, query: np.ndarray, query_normals: np.ndarray, tree_normals: np.ndarray,

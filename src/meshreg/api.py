@@ -200,6 +200,23 @@ def fit_score(vertices: np.ndarray, points: np.ndarray) -> float:
     return float(d_sf.mean() + np.sort(d_fs)[: int(0.8 * len(d_fs))].mean())
 
 
+def view_score(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, normals: np.ndarray) -> float:
+    """:func:`fit_score` for a single-view scan: points (N, 3) with normals (N, 3) against the part of
+    the fit (V, 3) its camera sees (facing the mean of the scan's normals and unoccluded along it), not
+    against the whole fit. On single views ``fit_score`` rewards bodies that bring their unseen side
+    near the seen points (measured on 4 views from behind: the truth scored 36-52 mm, drifted fits
+    26-32); this one does not (the truth 11-23)."""
+    from meshreg import geometry
+    from meshreg.anny_fit import VIEW_PIXEL
+
+    view = np.asarray(normals, np.float64).mean(axis=0)
+    view = view / np.linalg.norm(view)
+    seen = geometry.visible_from(vertices, geometry.vertex_normals(vertices, faces), view, *geometry.view_axes(view), VIEW_PIXEL)
+    d_sf, _ = cKDTree(vertices).query(points, workers=-1)
+    d_fs, _ = cKDTree(points).query(vertices[seen], workers=-1)
+    return float(d_sf.mean() + np.sort(d_fs)[: int(0.8 * len(d_fs))].mean())
+
+
 def _finish(scan, frame, tmpl, target, verts_c, conf, match, method, history, timings, settings, align_info, t0, lm):
     """The Registration record: vertices back in the scan's units and frame."""
     t = time.perf_counter()

@@ -58,6 +58,31 @@ def sample_surface(vertices, faces, count: int, rng: np.random.Generator):
     return pts, fid, bary
 
 
+def view_axes(view: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(right, up) unit image axes (3,) of an orthographic camera looking along -``view`` (3,), up as
+    near +z as the view allows."""
+    view = np.asarray(view, np.float64) / np.linalg.norm(view)
+    right = np.cross([0.0, 0.0, 1.0], view)
+    if np.linalg.norm(right) < 1e-6:  # looking straight down or up
+        right = np.array([1.0, 0.0, 0.0])
+    right = right / np.linalg.norm(right)
+    return right, np.cross(view, right)
+
+
+def visible_from(points: np.ndarray, normals: np.ndarray, view: np.ndarray, right: np.ndarray, up: np.ndarray,
+                 pixel: float) -> np.ndarray:
+    """(N,) bool: the points (N, 3) an orthographic camera looking along -``view`` sees (image axes
+    ``right``, ``up``; all unit (3,)): in each ``pixel``-sized cell (a z-buffer) the front-most, those
+    within 1.5 cells of it whose normals (N, 3) face the camera."""
+    depth = points @ view  # larger = closer to the camera
+    u = np.floor(points @ right / pixel).astype(np.int64)
+    w = np.floor(points @ up / pixel).astype(np.int64)
+    key = (u - u.min()) * (w.max() - w.min() + 1) + (w - w.min())
+    front = np.full(key.max() + 1, -np.inf)
+    np.maximum.at(front, key, depth)
+    return (depth > front[key] - 1.5 * pixel) & (normals @ view > 0.05)
+
+
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     """Indices of one point per occupied voxel (the first met), sorted."""
     keys = np.floor((points - points.min(0)) / voxel).astype(np.int64)

@@ -119,14 +119,7 @@ def visible_from(points, normals, azimuth_deg: float, pixel: float = 0.008) -> n
     a = np.deg2rad(azimuth_deg)
     view = np.array([np.cos(a), np.sin(a), 0.0])  # camera direction of gaze is -view
     right = np.array([-np.sin(a), np.cos(a), 0.0])
-    depth = points @ view  # larger = closer to the camera
-    u = np.floor(points @ right / pixel).astype(np.int64)
-    w = np.floor(points[:, 2] / pixel).astype(np.int64)
-    key = (u - u.min()) * (w.max() - w.min() + 1) + (w - w.min())
-    front = np.full(key.max() + 1, -np.inf)
-    np.maximum.at(front, key, depth)
-    facing = normals @ view > 0.05
-    return (depth > front[key] - 1.5 * pixel) & facing
+    return geometry.visible_from(points, normals, view, right, np.array([0.0, 0.0, 1.0]), pixel)
 
 
 def _add_floor(pts, nrm, verts, rng, density=20000):

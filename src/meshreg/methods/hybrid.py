@@ -9,7 +9,9 @@
    confidence-weighted, robust): a body model cannot follow LVD's local errors.
 3. The better-explaining body (``fit_score`` on the scan) is refined on the scan's surface
    (ICP rounds on the parametric body; on a single-view scan, :func:`one_sidedness`, only points
-   whose normals agree are matched).
+   whose normals agree are matched, and only the body's vertices the scan's camera could see). On a
+   single view bodies are compared by :func:`meshreg.api.view_score` (the seen part of the body), not
+   ``fit_score``, which there rewards bringing the unseen side near the seen points.
 4. If the refined body still explains a full scan poorly (``REPAIR_SCORE``), it is repaired
    (:func:`repair_limbs`): first the facing flipped (``FLIP``: LVD's gross failures on wide poses
    put the body front-to-back; measured on 18 wide scans, 464.5 -> 25.2, 397.1 -> 10.9 and 323.4 ->
@@ -135,7 +137,7 @@ def limb_move(params, name: str, opts, deadline):
     return out
 
 
-def repair_limbs(params, score: float, target, opts, deadline, stages=None, passes: int = REPAIR_PASSES):
+def repair_limbs(params, score: float, target, opts, deadline, stages=None, passes: int = REPAIR_PASSES, judge=None):
     """Repair of a refined body that explains the scan poorly: in each stage every move
     (:func:`limb_move`) is refined on the scan quickly (``REPAIR_ROUNDS`` rounds on ``REPAIR_VERTICES``
     vertices) and the best-explaining one, if better than the body, is refined fully and kept if it
@@ -143,10 +145,12 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
     forearm reset twice measured 42.6 -> 13.5 mm where once gave 42.6; ``FLIP`` runs in the first
     pass only; its own stage, since on a dev scan a leg swap that ranked better led to 323 mm where
     the flip led to 67.8). ``stages``: tuples of move names, default ``STAGES``; ``passes``: at most
-    this many. Returns (params, fit_score, names of the moves kept)."""
+    this many; ``judge``: vertices (V, 3) -> score, default ``fit_score`` on the target. Returns
+    (params, its score, names of the moves kept)."""
     from meshreg import anny_fit
     from meshreg.api import fit_score
 
+    judge = judge or (lambda v: fit_score(v, target.points))
     quick = dataclasses.replace(opts, scan_rounds=REPAIR_ROUNDS, vertex_subset=REPAIR_VERTICES)
     kept = []
     for k in range(passes):
@@ -159,12 +163,12 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
                 deadline.check("the limb repair")
                 moved = anny_fit.refine_to_scan(limb_move(params, name, quick, deadline), target.points, None, None,
                                                 quick, deadline, target.normals)
-                s = fit_score(moved.vertices(canonical=True), target.points)
+                s = judge(moved.vertices(canonical=True))
                 if best is None or s < best[0]:
                     best = (s, moved, name)
             if best is not None and best[0] < score:  # better even refined quickly: refine it fully
                 full = anny_fit.refine_to_scan(best[1], target.points, None, None, opts, deadline, target.normals)
-                s = fit_score(full.vertices(canonical=True), target.points)
+                s = judge(full.vertices(canonical=True))
                 if s < score:
                     params, score = full, s
                     kept.append(best[2])
@@ -194,11 +198,18 @@ def max_limb_deg(params) -> float:
 def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     """The hybrid on a prepared target (canonical frame). Returns the dict of ``api._nicp_pipeline``
     (template, result, history, align, landmarks) plus ``lvd`` info."""
-    from meshreg import anny_fit
-    from meshreg.api import _nicp_pipeline, fit_score, run_nicp
+    from meshreg import anny_fit, body
+    from meshreg.api import _nicp_pipeline, fit_score, run_nicp, view_score
 
     sided = one_sidedness(target.normals)
     partial = sided > PARTIAL_SIDEDNESS
+    # bodies are compared by what explains the scan; on a single view only by the part its camera sees
+    # (measured on 18 dev views: mean 31.9 -> 27.8 mm); the thresholds below stay on fit_score's scale
+    if partial:
+        judge = lambda v: view_score(v, body.faces(), target.points, target.normals)
+    else:
+        judge = lambda v: fit_score(v, target.points)
+    rough = {}  # fit_score of each view's fit and of the refined body ("body"), for the thresholds
     # on a single-view scan the refinement matches only points whose normals agree (no front-to-back matches)
     fo = anny_fit.FitOptions(iters=FIT_ITERS, scan_normal_match=partial)
     fits, predictions = {}, {}  # by view (degrees): [score, params, vertices, confidence, refined], LVD's output
@@ -215,7 +226,8 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
             v, conf, _ = predictions[deg]
             t = time.perf_counter()
             params = anny_fit.fit_correspondences(v, conf, fo, deadline=deadline)
-            fits[deg] = [fit_score(params.vertices(canonical=True), target.points), params, v, conf, None]
+            fits[deg] = [judge(params.vertices(canonical=True)), params, v, conf, None]
+            rough[deg] = fits[deg][0] if not partial else fit_score(params.vertices(canonical=True), target.points)
             timings["anny_fit"] = timings.get("anny_fit", 0.0) + time.perf_counter() - t
 
     def refine_best():
@@ -225,15 +237,16 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
             _, params, v, conf, _ = fits[best]
             params = anny_fit.refine_to_scan(params, target.points, v, conf, fo, deadline, target.normals)
             body_v = params.vertices(canonical=True)
-            fits[best][4] = (fit_score(body_v, target.points), params, body_v)
+            fits[best][4] = (judge(body_v), params, body_v)
+            rough["body"] = fits[best][4][0] if not partial else fit_score(body_v, target.points)
             timings["anny_refine"] = timings.get("anny_refine", 0.0) + time.perf_counter() - t
         return fits[best][4]
 
     try_views(VIEWS[0])
-    if min(f[0] for f in fits.values()) > GOOD_FIT:  # LVD may have confused front and back
+    if min(rough.values()) > GOOD_FIT:  # LVD may have confused front and back
         try_views(VIEWS[1])
     body_score, params, body_v = refine_best()
-    if body_score > FALLBACK_SCORE:  # LVD's start looks wrong: ask it from two more directions
+    if rough["body"] > FALLBACK_SCORE:  # LVD's start looks wrong: ask it from two more directions
         try_views(VIEWS[2])
         body_score, params, body_v = refine_best()
     repairs = None
@@ -245,7 +258,7 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
             print(f"hybrid: the fitted body explains the scan poorly (fit score {body_score * 1000:.1f} mm): "
                   "repairing its limbs (up to ~1 min) ...", file=sys.stderr, flush=True)
         moves = {"stages": ((HEAD_RESET,),), "passes": 1} if partial else {}
-        params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, **moves)
+        params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, judge=judge, **moves)
         body_v = params.vertices(canonical=True)
         timings["head_repair" if partial else "limb_repair"] = time.perf_counter() - t
     t = time.perf_counter()
@@ -260,7 +273,7 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
             "anny_body_score": round(body_score, 5), "anny_phenotype": params.phenotype.round(4).tolist(),
             "limb_repairs": repairs}
     result = {"template": start, "result": (verts, c, match), "history": history, "align": info, "landmarks": lm}
-    score = fit_score(verts, target.points)
+    score = judge(verts)
     info["hybrid_scores"] = {"anny": round(score, 5)}
     info["hybrid_choice"] = "anny"
     bent = max_limb_deg(params)
@@ -268,9 +281,9 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     info["scan_one_sidedness"] = round(sided, 3)
     # NICP alone from the rest template: competitive near the rest pose (no limb twist to find)
     # and a last resort when the learned start looks wrong
-    if body_score > FALLBACK_SCORE or bent < MILD_POSE_DEG:
+    if (rough["body"] if partial else body_score) > FALLBACK_SCORE or bent < MILD_POSE_DEG:
         alone = _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings, "fallback_")
-        s_alone = fit_score(alone["result"][0], target.points)
+        s_alone = judge(alone["result"][0])
         info["hybrid_scores"]["nicp"] = round(s_alone, 5)
         if partial:  # fit_score cannot see the unseen side slide: NICP alone only where it barely moved
             wins = alone["align"]["nicp_mean_move_m"] < SINGLE_VIEW_MAX_MOVE and s_alone < SINGLE_VIEW_SCORE_SLACK * score
