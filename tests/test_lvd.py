@@ -316,6 +316,37 @@ def test_single_view_refinement_keeps_the_truth():
     assert score(truth) < score(turned), (score(truth), score(turned))
 
 
+def test_head_turned_the_other_way_on_a_full_scan():
+    """A full scan whose fitted head is turned as far the wrong way as the truth's is the right way
+    (as LVD leaves some wide poses): the head stage keeps the mirrored head, the score drops and the
+    head comes near the truth. The move itself mirrors the neck and head's turn and tilt alone."""
+    from types import SimpleNamespace
+
+    from meshreg import anny_fit, body, geometry
+    from meshreg.anny_params import AnnyParams
+    from meshreg.api import fit_score
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+
+    labels = body.bone_labels()
+    p = AnnyParams.neutral()
+    p.pose[labels.index("upperarm01.L")] = [0.0, 0.0, 0.4]
+    p.pose[labels.index("neck01")] = [0.1, 0.05, 0.35]
+    p.pose[labels.index("head")] = [0.0, 0.0, 0.25]
+    truth = p.vertices(canonical=True)
+    scan = SimpleNamespace(points=truth, normals=geometry.vertex_normals(truth, body.faces()))
+    wrong = hybrid.limb_move(p, hybrid.HEAD_MIRROR, None, None)
+    moved = np.flatnonzero(np.any(wrong.pose != p.pose, axis=1))
+    assert {labels[i] for i in moved} == {"neck01", "head"}
+    assert np.allclose(wrong.pose[labels.index("neck01")], [0.1, -0.05, -0.35])
+    opts = anny_fit.FitOptions(scan_rounds=4)
+    s_wrong = fit_score(wrong.vertices(canonical=True), scan.points)
+    fixed, score, kept = hybrid.repair_limbs(wrong, s_wrong, scan, opts, Deadline(), stages=(hybrid.HEAD_STAGE,), passes=1)
+    head = body.vertex_parts() == body.PART_NAMES.index("head")
+    err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1)[head].mean()
+    assert kept == [hybrid.HEAD_MIRROR] and score < s_wrong, (kept, score, s_wrong)
+    assert err(fixed) < 0.2 * err(wrong), (err(fixed), err(wrong))
+
 def test_repair_moves():
     """A reset move puts the knee and everything below it at rest and nothing else; the bone
     tree's descendants are the limb's."""

@@ -16,8 +16,12 @@
    (:func:`repair_limbs`): first the facing flipped (``FLIP``: LVD's gross failures on wide poses
    put the body front-to-back; measured on 18 wide scans, 464.5 -> 25.2, 397.1 -> 10.9 and 323.4 ->
    67.8 mm), then the legs, or the arms, swapped left for right (crossed limbs), then a lower leg or forearm put
-   back at rest (a knee or elbow bent the wrong way), again while a pass keeps a move; a move that
-   explains the scan better replaces the body. Not on single views, where ``fit_score`` cannot see
+   back at rest (a knee or elbow bent the wrong way), then the neck and head turned the other way
+   (``HEAD_MIRROR``) or put back at rest (``HEAD_STAGE``), again while a pass keeps a move; a move
+   that explains the scan better replaces the body. From ``HEAD_REPAIR_SCORE`` up to
+   ``REPAIR_SCORE`` the head stage runs alone (measured on 18 wide scans: 31.6 -> 7.3, 24.3 -> 9.4,
+   25.2 -> 15.1 mm, where the fitted head was turned 37-39 degrees the wrong way; on everyday full
+   scans 5.0 -> 3.0 and 6.4 -> 4.2 mm; 3-5 s more). Not on single views, where ``fit_score`` cannot see
    the unseen side (measured: a leg swap chosen there went 24.5 -> 179.6 mm); there the one move is the neck and
    head put back at rest (``HEAD_RESET``): LVD is weakest on views from behind, and the fitted
    head turns 30-60 degrees with its errors (measured on 24 single views: 15 better, by up to
@@ -49,6 +53,7 @@ PARTIAL_SIDEDNESS = 0.3  # one_sidedness above this: a single-view scan
 SINGLE_VIEW_MAX_MOVE = 0.025  # metres: on a single view, NICP alone wins only if it moved the template less than this
 SINGLE_VIEW_SCORE_SLACK = 1.1  # ... and its fit_score is at most 10% above the Anny path's
 REPAIR_SCORE = 0.015  # metres: above this fit_score of the refined body (full scans), its limbs are repaired
+HEAD_REPAIR_SCORE = 0.010  # metres: above this fit_score of the refined body (full scans), its head is repaired
 REPAIR_PASSES = 3  # the repair's stages run again while a pass keeps a move, at most this many passes
 REPAIR_ROUNDS, REPAIR_VERTICES = 6, 3000  # the quick refinement that ranks a repair move (scan rounds, vertices the losses see)
 VIEWS = ((0.0,), (180.0,), (180.0, 90.0, 270.0))  # degrees about the vertical, tried in turn while the fit is poor
@@ -82,8 +87,11 @@ def lvd_view(model, points: np.ndarray, tmpl, degrees: float):
 FLIP = "facing flipped"  # the repair's first stage (first pass only): the body facing the other way on the fitted skeleton
 SWAPS = ("legs swapped", "arms swapped")  # its second
 RESETS = ("lower leg.L at rest", "lower leg.R at rest", "forearm.L at rest", "forearm.R at rest")  # its third
-STAGES = ((FLIP,), SWAPS, RESETS)
 HEAD_RESET = "head at rest"  # the single views' move: the neck and head (and the eyes) at rest
+HEAD_MIRROR = "head turned the other way"  # the neck and head's turn and tilt mirrored left for right
+HEAD_STAGE = (HEAD_MIRROR, HEAD_RESET)  # the full scans' fourth stage, and their only one from HEAD_REPAIR_SCORE up to REPAIR_SCORE
+STAGES = ((FLIP,), SWAPS, RESETS, HEAD_STAGE)
+HEAD_BONES = ("neck01", "neck02", "neck03", "head")
 RESET_TOP = {"lower leg.L at rest": "lowerleg01.L", "lower leg.R at rest": "lowerleg01.R", "forearm.L at rest": "lowerarm01.L",
              "forearm.R at rest": "lowerarm01.R", HEAD_RESET: "neck01"}  # reset move -> the top bone it puts at rest
 
@@ -117,7 +125,9 @@ def limb_move(params, name: str, opts, deadline):
     front-to-back confusion of LVD puts the true skeleton), a swap (the legs', or the arms', vertices
     (V, 3) sent where their mirror vertices are, the pose restarted from a per-bone Procrustes on
     those targets so that no local minimum has to be crossed, then fitted), or a bone and every bone
-    below it put back at rest (``RESET_TOP``: a knee or elbow, or with ``HEAD_RESET`` the neck)."""
+    below it put back at rest (``RESET_TOP``: a knee or elbow, or with ``HEAD_RESET`` the neck), or
+    the neck and head turned the other way (``HEAD_MIRROR``: on wide poses LVD's fitted head is often
+    turned as much the wrong way as the truth is the right way)."""
     from meshreg import anny_fit, body
 
     if name == FLIP:
@@ -133,6 +143,10 @@ def limb_move(params, name: str, opts, deadline):
         start = dataclasses.replace(params, pose=anny_fit.procrustes_pose(params, swapped, np.ones(len(swapped))))
         return anny_fit.fit_correspondences(swapped, None, opts, init=start, deadline=deadline)
     out = dataclasses.replace(params, pose=params.pose.copy())
+    if name == HEAD_MIRROR:  # a midline bone's mirror image: the same nod, the opposite turn and tilt
+        labels = body.bone_labels()
+        out.pose[[labels.index(b) for b in HEAD_BONES], 1:] *= -1.0
+        return out
     out.pose[descendants(RESET_TOP[name])] = 0.0
     return out
 
@@ -252,15 +266,16 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     repairs = None
     # full scans: crossed or bent-back limbs? single views (whose score cannot judge limbs): the
     # fitted head often turns with LVD's errors on a view from behind, so it is retried at rest
-    if partial or body_score > REPAIR_SCORE:
+    if partial or body_score > HEAD_REPAIR_SCORE:
         t = time.perf_counter()
-        if progress and not partial:
+        limbs = not partial and body_score > REPAIR_SCORE
+        if progress and limbs:
             print(f"hybrid: the fitted body explains the scan poorly (fit score {body_score * 1000:.1f} mm): "
                   "repairing its limbs (up to ~1 min) ...", file=sys.stderr, flush=True)
-        moves = {"stages": ((HEAD_RESET,),), "passes": 1} if partial else {}
+        moves = {} if limbs else {"stages": ((HEAD_RESET,),) if partial else (HEAD_STAGE,), "passes": 1}
         params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, judge=judge, **moves)
         body_v = params.vertices(canonical=True)
-        timings["head_repair" if partial else "limb_repair"] = time.perf_counter() - t
+        timings["limb_repair" if limbs else "head_repair"] = time.perf_counter() - t
     t = time.perf_counter()
     start = tmpl.with_vertices(body_v)
     short = dataclasses.replace(opts, stiffness=tuple(opts.stiffness[SKIP_LEVELS:]) or opts.stiffness)
@@ -271,7 +286,7 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     info = {"lvd_view": name(min(fits, key=lambda k: fits[k][0])), "lvd": predictions[0.0][2],
             "anny_fit_scores": {name(k): round(f[0], 5) for k, f in fits.items()},
             "anny_body_score": round(body_score, 5), "anny_phenotype": params.phenotype.round(4).tolist(),
-            "limb_repairs": repairs}
+            "limb_repairs": repairs, "scores_are": "view_score" if partial else "fit_score"}
     result = {"template": start, "result": (verts, c, match), "history": history, "align": info, "landmarks": lm}
     score = judge(verts)
     info["hybrid_scores"] = {"anny": round(score, 5)}
