@@ -430,9 +430,8 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     p_t = torch.as_tensor(pts)
     n_t = None if normals is None else torch.as_tensor(normals[pick])
     tree = cKDTree(pts)
-    if n_t is not None and opts.scan_normal_match:
-        view = normals[pick].mean(axis=0)
-        view_axes = (view / np.linalg.norm(view), *geometry.view_axes(view))
+    match_normals = n_t is not None and opts.scan_normal_match
+    camera = geometry.camera_of(normals[pick]) if match_normals else None
     everything = np.arange(1, prob.pose.shape[0])
     corr = None if correspondences is None else (torch.as_tensor(correspondences), torch.as_tensor(
         np.ones(len(correspondences)) if weights is None else weights))
@@ -442,27 +441,26 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     faces = body_faces()
     for r in range(opts.scan_rounds):
         deadline.check("the Anny fit (scan refinement)")
-        match_normals = n_t is not None and opts.scan_normal_match
         if match_normals:  # the normals and what the camera sees need the whole body
-            full = prob.params().vertices(canonical=True) if sub is not None else None
-            with torch.no_grad():
-                full = prob.body().numpy() if full is None else full
-            full_n = geometry.vertex_normals(full, faces)
-            seen_body = geometry.visible_from(full, full_n, *view_axes, VIEW_PIXEL)
-            v, vn, seen_body = (full, full_n, seen_body) if sub is None else (full[sub], full_n[sub], seen_body[sub])
+            if sub is None:
+                with torch.no_grad():
+                    v = prob.body().numpy()
+            else:
+                v = prob.params().vertices(canonical=True)
+            vn = geometry.vertex_normals(v, faces)
+            camera_sees = geometry.visible_from(v, vn, *camera, VIEW_PIXEL)
+            if sub is not None:
+                v, vn, camera_sees = v[sub], vn[sub], camera_sees[sub]
+            # nearest among the k nearest whose normals agree (no front-to-back matches)
+            d_v, near_v = _compatible(cKDTree(v), pts, normals[pick], vn)
+            d_b, near_p = _compatible(tree, v, vn, normals[pick])
+            ok = (d_b < 0.05) & camera_sees
         else:
             with torch.no_grad():
                 v = prob.body().numpy()
-            vn = None
-        if not match_normals:
             d_v, near_v = cKDTree(v).query(pts, workers=2)  # scan -> body
             d_b, near_p = tree.query(v, workers=2)  # body -> scan
-        else:  # nearest among the k nearest whose normals agree (no front-to-back matches)
-            d_v, near_v = _compatible(cKDTree(v), pts, normals[pick], vn)
-            d_b, near_p = _compatible(tree, v, vn, normals[pick])
-        ok = d_b < 0.05
-        if match_normals:
-            ok &= seen_body
+            ok = d_b < 0.05
         seen = torch.as_tensor(np.flatnonzero(np.isfinite(d_v)))
         nv, npt = torch.as_tensor(near_v[seen.numpy()]), torch.as_tensor(near_p[ok])
         ok_t = torch.as_tensor(np.flatnonzero(ok))

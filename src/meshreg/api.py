@@ -192,11 +192,12 @@ def fit_quality(vertices: np.ndarray, points: np.ndarray, template_name: str) ->
     return out
 
 
-def fit_score(vertices: np.ndarray, points: np.ndarray) -> float:
+def fit_score(vertices: np.ndarray, points: np.ndarray, seen: np.ndarray | None = None) -> float:
     """How well a fit (V, 3) explains target points (N, 3): mean scan-to-fit distance plus the
-    mean of the closest 80% fit-to-scan distances (unseen parts of a partial scan are ignored)."""
+    mean of the closest 80% fit-to-scan distances (unseen parts of a partial scan are ignored),
+    those of the vertices ``seen`` (V,) bool alone if given."""
     d_sf, _ = cKDTree(vertices).query(points, workers=-1)
-    d_fs, _ = cKDTree(points).query(vertices, workers=-1)
+    d_fs, _ = cKDTree(points).query(vertices if seen is None else vertices[seen], workers=-1)
     return float(d_sf.mean() + np.sort(d_fs)[: int(0.8 * len(d_fs))].mean())
 
 
@@ -209,12 +210,8 @@ def view_score(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, norm
     from meshreg import geometry
     from meshreg.anny_fit import VIEW_PIXEL
 
-    view = np.asarray(normals, np.float64).mean(axis=0)
-    view = view / np.linalg.norm(view)
-    seen = geometry.visible_from(vertices, geometry.vertex_normals(vertices, faces), view, *geometry.view_axes(view), VIEW_PIXEL)
-    d_sf, _ = cKDTree(vertices).query(points, workers=-1)
-    d_fs, _ = cKDTree(points).query(vertices[seen], workers=-1)
-    return float(d_sf.mean() + np.sort(d_fs)[: int(0.8 * len(d_fs))].mean())
+    seen = geometry.visible_from(vertices, geometry.vertex_normals(vertices, faces), *geometry.camera_of(normals), VIEW_PIXEL)
+    return fit_score(vertices, points, seen)
 
 
 def _finish(scan, frame, tmpl, target, verts_c, conf, match, method, history, timings, settings, align_info, t0, lm):

@@ -69,6 +69,14 @@ def view_axes(view: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return right, np.cross(view, right)
 
 
+def camera_of(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(view, right, up) unit (3,): the orthographic camera a single-view scan was taken from, looking
+    along minus the mean of its normals (N, 3); the axes as :func:`visible_from` takes them."""
+    view = np.asarray(normals, np.float64).mean(axis=0)
+    view = view / np.linalg.norm(view)
+    return (view, *view_axes(view))
+
+
 def visible_from(points: np.ndarray, normals: np.ndarray, view: np.ndarray, right: np.ndarray, up: np.ndarray,
                  pixel: float) -> np.ndarray:
     """(N,) bool: the points (N, 3) an orthographic camera looking along -``view`` sees (image axes

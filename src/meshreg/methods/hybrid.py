@@ -220,7 +220,8 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     # bodies are compared by what explains the scan; on a single view only by the part its camera sees
     # (measured on 18 dev views: mean 31.9 -> 27.8 mm); the thresholds below stay on fit_score's scale
     if partial:
-        judge = lambda v: view_score(v, body.faces(), target.points, target.normals)
+        faces = body.faces()
+        judge = lambda v: view_score(v, faces, target.points, target.normals)
     else:
         judge = lambda v: fit_score(v, target.points)
     rough = {}  # fit_score of each view's fit and of the refined body ("body"), for the thresholds
