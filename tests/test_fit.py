@@ -76,6 +76,41 @@ def test_forward_on_a_vertex_subset_is_the_full_bodys_rows(anny, dtype):
     assert (grads[1][1] - grads[0][1]).abs().max() < tol * 10
 
 
+@pytest.mark.parametrize("batch, subset", [(1, False), (3, False), (2, True)])
+def test_blend_skinning_is_annys_with_its_gradients(anny, batch, subset):
+    """skinning.blend_skinning (our torch skinning of the fits' inner loop) gives Anny's own skinned
+    vertices and the same gradients for the rest vertices and the bone transforms, batched and on a
+    vertex subset (rest vertices shared by the batch, as in forward)."""
+    from meshreg import body
+    from meshreg.anny_fit import fit_vertices
+    from meshreg.anny_params import _bone_transforms, rest_model
+    from meshreg.skinning import blend_skinning
+
+    m = body.anny_model()
+    gen = torch.Generator().manual_seed(3)
+    idx = fit_vertices(3000) if subset else None
+    ph = torch.rand(1, 6, generator=gen, dtype=torch.float64)
+    pose = 0.3 * torch.randn(batch, m.bone_count, 3, generator=gen, dtype=torch.float64)
+    rest = rest_model(ph, idx)
+    transforms = _bone_transforms(pose, torch.randn(batch, 3, generator=gen, dtype=torch.float64),
+                                  torch.randn(batch, 3, generator=gen, dtype=torch.float64), rest)[0]
+    w = torch.randn(batch, rest["rest_vertices"].shape[1], 3, generator=gen, dtype=torch.float64)
+    results = []
+    for ours in (False, True):
+        x = rest["rest_vertices"].clone().requires_grad_()
+        t = transforms.clone().requires_grad_()
+        if ours:
+            out = blend_skinning(x, t, idx)
+        else:
+            sel = slice(None) if idx is None else torch.as_tensor(idx)
+            out = m._skinning_method(x.expand(batch, -1, -1), bone_weights=m.vertex_bone_weights[sel][None],
+                                     bone_indices=m.vertex_bone_indices[sel][None], bone_transforms=t)
+        (out * w).sum().backward()
+        results.append((out.detach(), x.grad, t.grad))
+    for a, b in zip(results[1], results[0]):
+        assert a.shape == b.shape and (a - b).abs().max() < 1e-12 * max(1.0, float(b.abs().max()))
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_posed_joints_are_annys_skeleton(anny, dtype):
     """posed_joints gives Anny's own posed bone heads, differentiably (finite gradients)."""

@@ -12,7 +12,6 @@ at identity here; the global placement is ``rotation`` (3,) rotation vector and 
 """
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
 import json
@@ -21,8 +20,8 @@ import numpy as np
 import torch
 
 from meshreg.errors import MeshregError
+from meshreg.skinning import blend_skinning
 
-_WARM: list = []
 FORMAT = "meshreg-anny-params"
 NAMED_POSES = ("rest", "apose", "tpose")  # Anny's rest pose is an A-pose (arms ~48 degrees down)
 
@@ -262,27 +261,12 @@ def forward(phenotype, pose, rotation, translation, offsets=None, rest: dict | N
     from meshreg import body
 
     m = body.anny_model()
-    b = pose.shape[0]
     rest = rest_model(phenotype, vertices) if rest is None else rest
-    rest_v = rest["rest_vertices"].expand(b, -1, -1)
+    rest_v = rest["rest_vertices"]
     if offsets is not None:
         rest_v = rest_v + offsets.to(m.dtype)
     transforms, _ = _bone_transforms(pose, rotation, translation, rest)
-    quiet = body._quiet() if not _WARM else contextlib.nullcontext()  # warp prints on its first call
-    with quiet:
-        if vertices is None:
-            out = m.get_skinned_vertices(rest_v, transforms)
-        else:
-            from anny.skinning import skinning
-
-            sub = _subset(np.asarray(vertices, np.int64).tobytes())
-            if m._skinning_method is skinning.dense_linear_blend_skinning:
-                out = skinning.dense_linear_blend_skinning(rest_v, sub["dense_weights"], transforms)
-            else:
-                out = m._skinning_method(rest_v, bone_weights=sub["weights"], bone_indices=sub["indices"], bone_transforms=transforms)
-    if not _WARM:
-        _WARM.append(True)
-    return out
+    return blend_skinning(rest_v, transforms, vertices)
 
 
 def posed_joints(phenotype, pose, rotation, translation, rest: dict | None = None) -> torch.Tensor:
@@ -307,11 +291,7 @@ def _subset(key: bytes) -> dict:
 
     m = body.anny_model()
     idx = torch.as_tensor(np.frombuffer(key, np.int64).copy())
-    out = {"template": m.template_vertices[idx].contiguous(), "blendshapes": m.blendshapes[:, idx].contiguous(),
-           "weights": m.vertex_bone_weights[idx][None].contiguous(), "indices": m.vertex_bone_indices[idx][None].contiguous()}
-    if getattr(m, "dense_vertex_bone_weights", None) is not None:
-        out["dense_weights"] = m.dense_vertex_bone_weights[idx].contiguous()
-    return out
+    return {"template": m.template_vertices[idx].contiguous(), "blendshapes": m.blendshapes[:, idx].contiguous()}
 
 
 def pose_matrices(pose, rotation, translation) -> torch.Tensor:
