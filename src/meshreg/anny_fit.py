@@ -229,9 +229,11 @@ def procrustes_pose(params: AnnyParams, target: np.ndarray, weights: np.ndarray,
 
     from meshreg import body
 
+    from meshreg.anny_params import rest_model
+
     m = body.anny_model()
     with torch.no_grad():
-        out = m(pose_parameters=body.identity_pose(1), phenotype_kwargs=torch.as_tensor(params.phenotype)[None])
+        out = rest_model(torch.as_tensor(params.phenotype, dtype=torch.float64)[None])
     rest_poses = out["rest_bone_poses"][0].numpy()
     rest_v = out["rest_vertices"][0].numpy()
     heads = rest_poses[:, :3, 3]
