@@ -1,0 +1,75 @@
+"""The hybrid on a fixed set of synthetic cases, V2V and seconds per case: the set used to judge a change
+to the hybrid (it is chaotic: a change is judged on many cases, not one).
+
+    .venv/bin/python benchmarks/case_set.py [--set full|wide|single] [--json OUT]
+
+Cases are :mod:`lvd_eval`'s (3 mm noise, any facing, 40k points): ``full``: the 9 held-out full scans
+(rest, everyday, wide; seeds 5000+) and the wide scans of the dev seeds 6000-6400 (15); ``single``: the
+held-out single views and those of the dev seeds 6000, 6003, 6100-6500 (21 more).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from lvd_eval import CASES
+from meshreg import metrics
+from meshreg.synth import SynthOptions, body_case
+
+DEV = (6000, 6100, 6200, 6300, 6400)
+
+
+def case_list(which: str) -> list:
+    """[(name, options, seed)] of a set."""
+    by_name = {name: (opts, seed) for name, opts, seed in CASES}
+    out = []
+    if which in ("full", "wide"):
+        kinds = ("rest_points", "everyday_points", "wide_points") if which == "full" else ("wide_points",)
+        out += [(f"{k}_{i}", *by_name[f"{k}_{i}"]) for k in kinds for i in range(3)]
+        out += [(f"wide_points_{i}", by_name[f"wide_points_{i}"][0], by_name[f"wide_points_{i}"][1] + s0 - 5000)
+                for s0 in DEV for i in range(3)]
+    elif which == "single":
+        for s0 in (5000, 6000, 6003) + DEV[1:] + (6500,):
+            out += [(f"everyday_partial_{i}", by_name[f"everyday_partial_{i}"][0], by_name[f"everyday_partial_{i}"][1] + s0 - 5000)
+                    for i in range(3)]
+    else:
+        raise SystemExit(f"unknown set {which}")
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--set", default="full")
+    ap.add_argument("--json")
+    args = ap.parse_args()
+    from meshreg.api import register
+
+    register(body_case(1, SynthOptions(kind="points", n_points=20_000)).scan, method="nicp")  # warm-up
+    rows = []
+    for name, opts, seed in case_list(args.set):
+        case = body_case(seed, opts, name)
+        t = time.perf_counter()
+        reg = register(case.scan, method="hybrid")
+        sec = time.perf_counter() - t
+        a = reg.info["prealign"]
+        row = {"case": name, "seed": seed, "v2v_mean_mm": round(metrics.v2v(reg.vertices, case.gt, 1.0)["v2v_mean_mm"], 2),
+               "seconds": round(sec, 1), "limb_repairs": a.get("limb_repairs"), "choice": a.get("hybrid_choice"),
+               "timings": {k: round(v, 2) for k, v in reg.timings.items()}}
+        rows.append(row)
+        print(seed, name, row["v2v_mean_mm"], row["seconds"], row["limb_repairs"], flush=True)
+    v = np.array([r["v2v_mean_mm"] for r in rows])
+    s = np.array([r["seconds"] for r in rows])
+    summary = {"cases": len(rows), "mean_mm": round(float(v.mean()), 2), "median_mm": round(float(np.median(v)), 2),
+               "within_15mm": int((v <= 15).sum()), "within_30mm": int((v <= 30).sum()),
+               "median_s": round(float(np.median(s)), 1), "total_s": round(float(s.sum()), 1)}
+    print(summary)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"set": args.set, "summary": summary, "rows": rows}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
