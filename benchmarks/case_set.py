@@ -57,7 +57,8 @@ def main():
         a = reg.info["prealign"]
         row = {"case": name, "seed": seed, "v2v_mean_mm": round(metrics.v2v(reg.vertices, case.gt, 1.0)["v2v_mean_mm"], 2),
                "seconds": round(sec, 1), "limb_repairs": a.get("limb_repairs"), "choice": a.get("hybrid_choice"),
-               "timings": {k: round(v, 2) for k, v in reg.timings.items()}}
+               "timings": {k: round(v, 2) for k, v in reg.timings.items()}, "fit_quality": reg.info.get("fit_quality"),
+               "hybrid_scores": a.get("hybrid_scores"), "scores_are": a.get("scores_are"), "one_sidedness": a.get("scan_one_sidedness")}
         rows.append(row)
         print(seed, name, row["v2v_mean_mm"], row["seconds"], row["limb_repairs"], flush=True)
     v = np.array([r["v2v_mean_mm"] for r in rows])

@@ -156,3 +156,33 @@ def test_atomic_write_has_normal_permissions(tmp_path):
         os.umask(old)
     assert (tmp_path / "r.json").stat().st_mode & 0o777 == 0o644
     assert [p.name for p in tmp_path.iterdir()] == ["r.json"]  # no temporary file left
+
+
+def test_outputs_appear_together_or_not_at_all(tmp_path, monkeypatch):
+    """write_registration (register, demo, batch) stages its outputs: when drawing the picture fails after
+    the mesh and report were written, none of them is left, nor any temporary file; on success all are."""
+    from meshreg import cli, render
+    from meshreg.io_utils import all_or_nothing, save_json
+    from meshreg.registration import Registration
+
+    v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    f = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
+    reg = Registration(vertices=v, faces=f, correspondences=np.full(4, -1), confidence=np.ones(4), method="nicp")
+    outs = [tmp_path / "fit.ply", tmp_path / "fit.json", tmp_path / "fit.png"]
+
+    def broken(*args, **kwargs):
+        raise MeshregError("cannot draw")
+
+    monkeypatch.setattr(render, "render_views", broken)
+    with pytest.raises(MeshregError, match="cannot draw"):
+        cli.write_registration(reg, *outs)
+    assert list(tmp_path.iterdir()) == []
+    monkeypatch.undo()
+    cli.write_registration(reg, *outs)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in outs)
+    assert len(load_scan(outs[0]).points) == 4
+    with all_or_nothing():  # nested blocks join the outer one; nothing appears before its end
+        with all_or_nothing():
+            save_json(tmp_path / "a.json", {"a": 1})
+        assert not (tmp_path / "a.json").exists()
+    assert json.loads((tmp_path / "a.json").read_text()) == {"a": 1}

@@ -361,16 +361,19 @@ def cmd_fit(args) -> int:
     params = fit(args.source, offsets=args.offsets, units=args.units, up=args.up, method=args.method, seed=args.seed,
                  max_seconds=args.max_seconds, progress=not args.quiet)
     verts = params.vertices()
-    if args.mesh:
-        _write_mesh(args.mesh, verts, body.faces(), (args.source,))
-    if args.png:
-        from meshreg.prepare import up_rotation
-        from meshreg.render import render_views
+    from meshreg.io_utils import all_or_nothing
 
-        d = params.info["distance_to_input_mm"]
-        render_views(args.png, verts @ up_rotation(params.frame["up"]).T, body.faces(), params.residual_mm, vmax=30.0,
-                     label="distance to input (mm)", title=f"meshreg fit: mean {d['mean']:.1f} mm", forbid=(args.source,))
-    save_params(params, args.out)
+    with all_or_nothing():  # the parameters, mesh and picture together, or none of them
+        if args.mesh:
+            _write_mesh(args.mesh, verts, body.faces(), (args.source,))
+        if args.png:
+            from meshreg.prepare import up_rotation
+            from meshreg.render import render_views
+
+            d = params.info["distance_to_input_mm"]
+            render_views(args.png, verts @ up_rotation(params.frame["up"]).T, body.faces(), params.residual_mm, vmax=30.0,
+                         label="distance to input (mm)", title=f"meshreg fit: mean {d['mean']:.1f} mm", forbid=(args.source,))
+        save_params(params, args.out)
     if not args.quiet:
         m = params.info["measurements"]
         print(f"fitted {Path(args.source).name} -> {args.out}: mean distance {params.info['distance_to_input_mm']['mean']:.1f} mm, "
@@ -397,26 +400,27 @@ def cmd_repose(args) -> int:
 def write_registration(reg, out, report=None, png=None, forbid=(), html=None, scan=None, values=None, label=None, vmax=None):
     """The registration's mesh (or .npy), and on request its JSON report, PNG and HTML report.
     html needs ``scan`` (a path or a Scan); ``values`` (V,) default 1 - confidence."""
-    from meshreg.io_utils import save_json
+    from meshreg.io_utils import all_or_nothing, save_json
 
-    _write_mesh(out, reg.vertices, reg.faces, forbid)
-    if report:
-        save_json(report, reg.report(), forbid)
-    if png:
-        from meshreg.render import render_views
+    with all_or_nothing():  # all of them or, if one fails, none
+        _write_mesh(out, reg.vertices, reg.faces, forbid)
+        if report:
+            save_json(report, reg.report(), forbid)
+        if png:
+            from meshreg.render import render_views
 
-        render_views(png, _z_up(reg), reg.faces, 1.0 - reg.confidence, label="1 - confidence", vmax=1.0, forbid=forbid)
-    if html:
-        from meshreg.prepare import up_rotation
-        from meshreg.report_html import write_html
-        from meshreg.scan import Scan, load_scan
+            render_views(png, _z_up(reg), reg.faces, 1.0 - reg.confidence, label="1 - confidence", vmax=1.0, forbid=forbid)
+        if html:
+            from meshreg.prepare import up_rotation
+            from meshreg.report_html import write_html
+            from meshreg.scan import Scan, load_scan
 
-        sc = scan if isinstance(scan, Scan) else load_scan(scan)
-        up = up_rotation(reg.info.get("up", "z"))
-        vals = 1.0 - reg.confidence if values is None else values
-        write_html(html, sc.points @ up.T, _z_up(reg), reg.faces, vals, label or "1 - confidence",
-                   vmax=1.0 if values is None else vmax, correspondences=reg.correspondences,
-                   title=f"meshreg {reg.method}", forbid=forbid)
+            sc = scan if isinstance(scan, Scan) else load_scan(scan)
+            up = up_rotation(reg.info.get("up", "z"))
+            vals = 1.0 - reg.confidence if values is None else values
+            write_html(html, sc.points @ up.T, _z_up(reg), reg.faces, vals, label or "1 - confidence",
+                       vmax=1.0 if values is None else vmax, correspondences=reg.correspondences,
+                       title=f"meshreg {reg.method}", forbid=forbid)
 
 
 def _z_up(reg):
@@ -577,7 +581,7 @@ def cmd_image(args) -> int:
 def cmd_demo(args) -> int:
     from meshreg import body, metrics, synth
     from meshreg.api import register
-    from meshreg.io_utils import save_json
+    from meshreg.io_utils import all_or_nothing, save_json
     from meshreg.render import render_views
 
     out = Path(args.out)
@@ -591,13 +595,12 @@ def cmd_demo(args) -> int:
     reg_s = time.perf_counter() - t
     m = metrics.v2v(reg.vertices, case.gt, 1.0, body.vertex_parts(), body.PART_NAMES)
     err = metrics.per_vertex_error_mm(reg.vertices, case.gt)
-    write_registration(reg, out / "registered.ply", out / "report.json", html=out / "report.html", scan=paths["scan"],
-                       values=err, label="error (mm)", vmax=30.0)
-    report = json.loads((out / "report.json").read_text())
-    report["accuracy"] = m
-    save_json(out / "report.json", report)
-    render_views(out / "registered.png", reg.vertices, reg.faces, err, vmax=30.0,
-                 title=f"meshreg {reg.method}: V2V mean {m['v2v_mean_mm']:.1f} mm, {reg_s:.1f} s")
+    with all_or_nothing():
+        write_registration(reg, out / "registered.ply", html=out / "report.html", scan=paths["scan"],
+                           values=err, label="error (mm)", vmax=30.0)
+        save_json(out / "report.json", {**reg.report(), "accuracy": m})
+        render_views(out / "registered.png", reg.vertices, reg.faces, err, vmax=30.0,
+                     title=f"meshreg {reg.method}: V2V mean {m['v2v_mean_mm']:.1f} mm, {reg_s:.1f} s")
     print(f"V2V mean {m['v2v_mean_mm']:.1f} mm (median {m['v2v_median_mm']:.1f}, p90 {m['v2v_p90_mm']:.1f}); "
           f"register {reg_s:.1f} s; wrote {out}/registered.ply, report.json, registered.png, report.html "
           f"({time.perf_counter() - t0:.0f} s in all)")

@@ -1,4 +1,5 @@
-"""Writing files safely: a temporary file in the same folder, then an atomic rename."""
+"""Writing files safely: a temporary file in the same folder, then an atomic rename; and, with
+:func:`all_or_nothing`, several outputs that appear together or not at all."""
 from __future__ import annotations
 
 import contextlib
@@ -29,13 +30,43 @@ def atomic_path(path: str | os.PathLike, forbid: tuple = ()):
     os.close(fd)
     umask = os.umask(0)
     os.umask(umask)
+    staged = False
     try:
         yield Path(tmp)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600: give the file the usual permissions
-        os.replace(tmp, path)
+        if _STAGED is not None:  # inside all_or_nothing: renamed with the others at its end
+            _STAGED.append((tmp, path))
+            staged = True
+        else:
+            os.replace(tmp, path)
     finally:
-        if os.path.exists(tmp):
+        if not staged and os.path.exists(tmp):
             os.unlink(tmp)
+
+
+_STAGED: list | None = None  # (temporary, final) paths written inside all_or_nothing
+
+
+@contextlib.contextmanager
+def all_or_nothing():
+    """Every file written through :func:`atomic_path` inside the block stays a temporary file until
+    the block ends; then all are renamed into place, or, if the block raised, all are deleted (a
+    command that fails half-way, say while drawing its picture, leaves none of its outputs). Nested
+    blocks join the outer one."""
+    global _STAGED
+    if _STAGED is not None:
+        yield
+        return
+    _STAGED = []
+    try:
+        yield
+        for tmp, path in _STAGED:
+            os.replace(tmp, path)
+    finally:
+        for tmp, _ in _STAGED:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        _STAGED = None
 
 
 def save_json(path, obj, forbid: tuple = ()) -> None:
