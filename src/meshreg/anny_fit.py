@@ -228,7 +228,6 @@ def procrustes_pose(params: AnnyParams, target: np.ndarray, weights: np.ndarray,
     import roma
 
     from meshreg import body
-
     from meshreg.anny_params import rest_model
 
     m = body.anny_model()
