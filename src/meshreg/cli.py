@@ -351,6 +351,7 @@ def cmd_fit(args) -> int:
     from meshreg.anny_params import save_params
     from meshreg.errors import Deadline, MeshregError
     from meshreg.fitting import fit
+    from meshreg.io_utils import all_or_nothing
 
     _check_outputs([args.source], [args.out, args.mesh, args.png])
     if Path(args.out).suffix.lower() != ".json":
@@ -361,8 +362,6 @@ def cmd_fit(args) -> int:
     params = fit(args.source, offsets=args.offsets, units=args.units, up=args.up, method=args.method, seed=args.seed,
                  max_seconds=args.max_seconds, progress=not args.quiet)
     verts = params.vertices()
-    from meshreg.io_utils import all_or_nothing
-
     with all_or_nothing():  # the parameters, mesh and picture together, or none of them
         if args.mesh:
             _write_mesh(args.mesh, verts, body.faces(), (args.source,))
