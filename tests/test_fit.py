@@ -111,6 +111,70 @@ def test_blend_skinning_is_annys_with_its_gradients(anny, batch, subset):
         assert a.shape == b.shape and (a - b).abs().max() < 1e-12 * max(1.0, float(b.abs().max()))
 
 
+@pytest.mark.parametrize("batch, subset", [(1, False), (3, False), (2, True)])
+def test_rest_model_is_annys_with_its_gradient(anny, batch, subset):
+    """rest_model (its phenotype Jacobian from forward differences, exact where Anny is multilinear)
+    gives Anny's own rest vertices and bones and autograd's gradient through Anny's operations, also
+    at the top of the phenotype range (where the difference steps backwards) and on a vertex subset."""
+    from meshreg import body
+    from meshreg.anny_fit import fit_vertices
+    from meshreg.anny_params import rest_model
+
+    m = body.anny_model()
+    gen = torch.Generator().manual_seed(6)
+    idx = fit_vertices(3000) if subset else None
+    ph = torch.rand(batch, 6, generator=gen, dtype=torch.float64)
+    ph[0, 1] = 1.0
+    ph.requires_grad_()
+    sel = slice(None) if idx is None else torch.as_tensor(idx)
+    w_v = torch.randn(batch, m.template_vertices.shape[0], 3, generator=gen, dtype=torch.float64)[:, sel]
+    w_p = torch.randn(batch, m.bone_count, 4, 4, generator=gen, dtype=torch.float64)
+    _, p, lc, fa = m.get_tensor_inputs(None, ph, None, None)
+    ref = m.get_rest_model(m._get_phenotype_blendshape_coefficients(p, lc, fa))
+    ref = {**ref, "rest_vertices": ref["rest_vertices"][:, sel]}
+    ours = rest_model(ph, idx)
+    results = []
+    for out in (ref, ours):
+        g = torch.autograd.grad((out["rest_vertices"] * w_v).sum() + (out["rest_bone_poses"] * w_p).sum(), ph)[0]
+        results.append((out["rest_vertices"].detach(), out["rest_bone_poses"].detach(), g))
+    for a, b in zip(results[1], results[0]):
+        assert a.shape == b.shape and (a - b).abs().max() < 1e-9 * max(1.0, float(b.abs().max()))
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_kinematics_are_annys_with_their_gradients(anny, batch):
+    """kinematics.bone_transforms (our chain with its analytic backward) gives Anny's own skinning
+    transforms and posed bone poses, and the same gradients for the pose, the placement and the
+    phenotype (through the rest bones), with bones at rest and one turned by 1e-8 rad (roma's
+    first-order branch), batched on one shared rest model or on one per body."""
+    from meshreg import body
+    from meshreg.anny_params import pose_matrices, rest_model
+    from meshreg.kinematics import bone_transforms
+
+    m = body.anny_model()
+    gen = torch.Generator().manual_seed(5)
+    ph = torch.rand(batch, 6, generator=gen, dtype=torch.float64).requires_grad_()
+    pose = 0.4 * torch.randn(batch, m.bone_count, 3, generator=gen, dtype=torch.float64)
+    pose[0, 5], pose[-1, 7] = 0.0, 1e-8
+    pose.requires_grad_()
+    rot, tr = (torch.randn(batch, 3, generator=gen, dtype=torch.float64).requires_grad_() for _ in range(2))
+    w_t, w_p = (torch.randn(batch, m.bone_count, 4, 4, generator=gen, dtype=torch.float64) for _ in range(2))
+    results = []
+    for ours in (False, True):
+        rest = rest_model(ph)["rest_bone_poses"]
+        t, p = bone_transforms(pose, rot, tr, rest) if ours else m.get_bone_transforms(pose_matrices(pose, rot, tr), rest)
+        grads = torch.autograd.grad((t * w_t).sum() + (p * w_p).sum(), [ph, pose, rot, tr])
+        results.append((t.detach(), p.detach(), *grads))
+    for a, b in zip(results[1], results[0]):
+        assert a.shape == b.shape and (a - b).abs().max() < 1e-12 * max(1.0, float(b.abs().max()))
+    shared = [rest_model(ph[:1].detach())["rest_bone_poses"].requires_grad_() for _ in range(2)]  # one for the batch
+    t = bone_transforms(pose.detach(), rot.detach(), tr.detach(), shared[0])[0]
+    ref = m.get_bone_transforms(pose_matrices(pose.detach(), rot.detach(), tr.detach()), shared[1].expand(batch, -1, -1, -1))[0]
+    (t * w_t).sum().backward()
+    (ref * w_t).sum().backward()
+    assert (t - ref).abs().max() < 1e-12 and (shared[0].grad - shared[1].grad).abs().max() < 1e-10
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_posed_joints_are_annys_skeleton(anny, dtype):
     """posed_joints gives Anny's own posed bone heads, differentiably (finite gradients)."""

@@ -204,21 +204,22 @@ def rest_model(phenotype, vertices: np.ndarray | None = None) -> dict:
 
     ``vertices``: indices (K,) of the vertices wanted; rest_vertices is then (B, K, 3), computed
     on those alone (the blendshapes are most of the rest model's cost), the bones exactly as Anny's.
+    Differentiable: the blendshape coefficients and the vertices come from :class:`_RestShape`
+    (their phenotype Jacobian formed in the forward pass), the bones by autograd from the coefficients.
     """
     from meshreg import body
 
     m = body.anny_model()
-    _, ph, lc, fa = m.get_tensor_inputs(None, phenotype.to(m.dtype), None, None)
-    coeffs = m._get_phenotype_blendshape_coefficients(ph, lc, fa)
-    if vertices is None or m.bone_orientation != "cached" or m.rest_orientation_refiner is not None:
-        out = m.get_rest_model(coeffs)
+    if m.bone_orientation != "cached" or m.rest_orientation_refiner is not None:  # not Anny 0.6.2's default: Anny's own
+        _, ph, lc, fa = m.get_tensor_inputs(None, phenotype.to(m.dtype), None, None)
+        out = m.get_rest_model(m._get_phenotype_blendshape_coefficients(ph, lc, fa))
         if vertices is not None:
             out = {**out, "rest_vertices": out["rest_vertices"][:, torch.as_tensor(vertices)]}
         return out
     import roma
 
-    sub = _subset(np.asarray(vertices, np.int64).tobytes())  # Anny's "cached" bone orientation (0.6.2), for a subset
-    rest_v = sub["template"][None] + torch.einsum("cpd,bc->bpd", sub["blendshapes"], coeffs)
+    sub = _subset(b"" if vertices is None else np.asarray(vertices, np.int64).tobytes())  # Anny's "cached" bone orientation (0.6.2)
+    coeffs, rest_v = _RestShape.apply(phenotype.to(m.dtype), sub["template"], sub["blendshapes"])
     heads = m.template_bone_heads[None] + torch.einsum("cpd,bc->bpd", m.bone_heads_blendshapes, coeffs)
     orient = roma.special_procrustes(m.bone_template_orientation_matrices[None] +
                                      torch.einsum("ba,akij->bkij", coeffs, m.bone_orientation_blendshapes))
@@ -226,6 +227,39 @@ def rest_model(phenotype, vertices: np.ndarray | None = None) -> dict:
     if m.root_identity_orientation:
         poses[:, 0, :3, :3] = torch.eye(3, dtype=poses.dtype)
     return {"rest_vertices": rest_v, "rest_bone_heads": heads, "rest_bone_poses": poses}
+
+
+PHENOTYPE_STEP = 1e-5  # the forward difference of _RestShape's Jacobian (exact: Anny is multilinear in each cell)
+
+
+class _RestShape(torch.autograd.Function):
+    """Phenotypes (B, 6) -> (blendshape coefficients (B, C), rest vertices (B, K, 3)) = template +
+    coefficients @ blendshapes. Anny's coefficients are piecewise multilinear in the phenotype, so
+    a forward difference in each coordinate is their exact derivative (to 1e-11 inside a cell): the
+    forward pass evaluates the coefficients of the 7 phenotypes (B, 7 of them) together without
+    autograd's bookkeeping of Anny's ~200 small operations, and keeps their Jacobian (B, 6, C)."""
+
+    @staticmethod
+    def forward(ctx, phenotype, template, blendshapes):
+        from meshreg import body
+
+        m = body.anny_model()
+        b, n_ph = phenotype.shape
+        step = torch.where(phenotype + PHENOTYPE_STEP <= 1.0, PHENOTYPE_STEP, -PHENOTYPE_STEP)  # (B, 6)
+        batch = torch.cat([phenotype[:, None], phenotype[:, None] + torch.diag_embed(step)], 1).reshape(-1, n_ph)
+        _, ph, lc, fa = m.get_tensor_inputs(None, batch, None, None)
+        c = m._get_phenotype_blendshape_coefficients(ph, lc, fa).reshape(b, n_ph + 1, -1)  # (B, 7, C)
+        c0 = c[:, 0].contiguous()
+        ctx.save_for_backward((c[:, 1:] - c[:, :1]) / step[..., None], blendshapes)
+        return c0, (template.reshape(1, -1) + c0 @ blendshapes).reshape(b, -1, 3)
+
+    @staticmethod
+    def backward(ctx, g_coeffs, g_vertices):
+        dc, blendshapes = ctx.saved_tensors
+        g = g_coeffs
+        if g_vertices is not None:
+            g = g + g_vertices.reshape(g_vertices.shape[0], -1) @ blendshapes.T
+        return torch.einsum("bkc,bc->bk", dc, g), None, None
 
 
 def linear_rest_model(phenotype0: torch.Tensor, h: float = 1e-4):
@@ -278,20 +312,24 @@ def posed_joints(phenotype, pose, rotation, translation, rest: dict | None = Non
 
 def _bone_transforms(pose, rotation, translation, rest: dict) -> tuple[torch.Tensor, torch.Tensor]:
     """Anny's kinematics: (skinning transforms, posed bone poses), each (B, J, 4, 4), for the pose
-    and placement of :func:`forward` on ``rest`` (:func:`rest_model`)."""
-    from meshreg import body
+    and placement of :func:`forward` on ``rest`` (:func:`rest_model`); Anny's ``get_bone_transforms``
+    on :func:`pose_matrices`, with an analytic backward (:mod:`meshreg.kinematics`)."""
+    from meshreg.kinematics import bone_transforms
 
-    return body.anny_model().get_bone_transforms(pose_matrices(pose, rotation, translation), rest["rest_bone_poses"])
+    return bone_transforms(pose, rotation, translation, rest["rest_bone_poses"])
 
 
 @functools.lru_cache(maxsize=8)
 def _subset(key: bytes) -> dict:
-    """Anny's per-vertex data restricted to the vertex indices packed in ``key`` (int64 bytes), cached."""
+    """Anny's template (K, 3) and blendshapes (C, K * 3) restricted to the vertex indices packed in
+    ``key`` (int64 bytes; empty: all, Anny's own arrays), cached."""
     from meshreg import body
 
     m = body.anny_model()
+    if not key:
+        return {"template": m.template_vertices, "blendshapes": m.blendshapes.reshape(m.blendshapes.shape[0], -1)}
     idx = torch.as_tensor(np.frombuffer(key, np.int64).copy())
-    return {"template": m.template_vertices[idx].contiguous(), "blendshapes": m.blendshapes[:, idx].contiguous()}
+    return {"template": m.template_vertices[idx].contiguous(), "blendshapes": m.blendshapes[:, idx].reshape(m.blendshapes.shape[0], -1).contiguous()}
 
 
 def pose_matrices(pose, rotation, translation) -> torch.Tensor:
