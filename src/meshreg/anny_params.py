@@ -216,17 +216,10 @@ def rest_model(phenotype, vertices: np.ndarray | None = None) -> dict:
         if vertices is not None:
             out = {**out, "rest_vertices": out["rest_vertices"][:, torch.as_tensor(vertices)]}
         return out
-    import roma
-
     sub = _subset(b"" if vertices is None else np.asarray(vertices, np.int64).tobytes())  # Anny's "cached" bone orientation (0.6.2)
     coeffs, rest_v = _RestShape.apply(phenotype.to(m.dtype), sub["template"], sub["blendshapes"])
-    heads = m.template_bone_heads[None] + torch.einsum("cpd,bc->bpd", m.bone_heads_blendshapes, coeffs)
-    orient = roma.special_procrustes(m.bone_template_orientation_matrices[None] +
-                                     torch.einsum("ba,akij->bkij", coeffs, m.bone_orientation_blendshapes))
-    poses = roma.Rigid(linear=orient, translation=heads).to_homogeneous()
-    if m.root_identity_orientation:
-        poses[:, 0, :3, :3] = torch.eye(3, dtype=poses.dtype)
-    return {"rest_vertices": rest_v, "rest_bone_heads": heads, "rest_bone_poses": poses}
+    poses = _RestBones.apply(coeffs)
+    return {"rest_vertices": rest_v, "rest_bone_heads": poses[..., :3, 3], "rest_bone_poses": poses}
 
 
 PHENOTYPE_STEP = 1e-5  # the forward difference of _RestShape's Jacobian (exact: Anny is multilinear in each cell)
@@ -260,6 +253,62 @@ class _RestShape(torch.autograd.Function):
         if g_vertices is not None:
             g = g + g_vertices.reshape(g_vertices.shape[0], -1) @ blendshapes.T
         return torch.einsum("bkc,bc->bk", dc, g), None, None
+
+
+class _RestBones(torch.autograd.Function):
+    """Blendshape coefficients (B, C) -> rest bone poses (B, J, 4, 4), as Anny's "cached" bone
+    orientation: heads = template + coefficients @ head blendshapes, orientations = the rotation
+    nearest template + coefficients @ orientation blendshapes (roma's ``special_procrustes``; here by
+    SVD, with the polar factor's analytic derivative and roma's damping), the root's at identity when
+    the model says so. In numpy: autograd's bookkeeping of the same was 1.3 ms of an evaluation."""
+
+    @staticmethod
+    def forward(ctx, coeffs):
+        c = _bone_blendshapes()
+        w = coeffs.detach().numpy()
+        b = w.shape[0]
+        heads = (c["heads"] + w @ c["head_shapes"]).reshape(b, -1, 3)
+        m = (c["orient"] + w @ c["orient_shapes"]).reshape(b, -1, 3, 3)
+        u, sv, vt = np.linalg.svd(m)
+        flip = np.linalg.det(u @ vt) < 0  # the nearest rotation, not a reflection
+        u[..., :, 2] *= np.where(flip, -1.0, 1.0)[..., None]
+        sv[..., 2] *= np.where(flip, -1.0, 1.0)
+        rot = u @ vt
+        if c["root_identity"]:
+            rot[:, 0] = np.eye(3)
+        poses = np.zeros(rot.shape[:-2] + (4, 4))
+        poses[..., :3, :3], poses[..., :3, 3], poses[..., 3, 3] = rot, heads, 1.0
+        ctx.svd = (u, sv, vt)
+        return torch.from_numpy(poses)
+
+    @staticmethod
+    def backward(ctx, grad):
+        c = _bone_blendshapes()
+        u, sv, vt = ctx.svd
+        g = grad.numpy()
+        g_rot = g[..., :3, :3].copy()
+        if c["root_identity"]:
+            g_rot[:, 0] = 0.0
+        x = np.swapaxes(u, -1, -2) @ g_rot @ np.swapaxes(vt, -1, -2)  # U^T G V
+        t = sv[..., :, None] + sv[..., None, :]  # pairwise sums of the signed singular values
+        k = (x - np.swapaxes(x, -1, -2)) * (t / (t * t + 1e-10))
+        g_m = u @ k @ vt
+        b = g.shape[0]
+        out = g_m.reshape(b, -1) @ c["orient_shapes"].T + np.ascontiguousarray(g[..., :3, 3]).reshape(b, -1) @ c["head_shapes"].T
+        return torch.from_numpy(out)
+
+
+@functools.lru_cache(maxsize=1)
+def _bone_blendshapes() -> dict:
+    """Anny's bone heads (J * 3,) and orientation matrices (J * 9,) at the template and their
+    blendshapes (C, J * 3), (C, J * 9), as numpy arrays."""
+    from meshreg import body
+
+    m = body.anny_model()
+    n_c = m.bone_heads_blendshapes.shape[0]
+    return {"heads": m.template_bone_heads.numpy().reshape(-1), "head_shapes": m.bone_heads_blendshapes.numpy().reshape(n_c, -1),
+            "orient": m.bone_template_orientation_matrices.numpy().reshape(-1),
+            "orient_shapes": m.bone_orientation_blendshapes.numpy().reshape(n_c, -1), "root_identity": bool(m.root_identity_orientation)}
 
 
 def linear_rest_model(phenotype0: torch.Tensor, h: float = 1e-4):
