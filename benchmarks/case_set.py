@@ -1,15 +1,18 @@
 """The hybrid on a fixed set of synthetic cases, V2V and seconds per case: the set used to judge a change
 to the hybrid (it is chaotic: a change is judged on many cases, not one).
 
-    .venv/bin/python benchmarks/case_set.py [--set full|wide|single] [--json OUT]
+    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|booth] [--json OUT]
 
 Cases are :mod:`lvd_eval`'s (3 mm noise, any facing, 40k points): ``full``: the 9 held-out full scans
 (rest, everyday, wide; seeds 5000+) and the wide scans of the dev seeds 6000-6400 (15); ``single``: the
-held-out single views and those of the dev seeds 6000, 6003, 6100-6500 (21 more).
+held-out single views and those of the dev seeds 6000, 6003, 6100-6500 (21 more); ``booth``: the 9
+held-out full scans' bodies and poses seen by a booth scanner (``SynthOptions(kind="booth")``: 8 cameras
+around the body; no soles, no top of the head, no armpits or crotch).
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 
@@ -31,6 +34,9 @@ def case_list(which: str) -> list:
         out += [(f"{k}_{i}", *by_name[f"{k}_{i}"]) for k in kinds for i in range(3)]
         out += [(f"wide_points_{i}", by_name[f"wide_points_{i}"][0], by_name[f"wide_points_{i}"][1] + s0 - 5000)
                 for s0 in DEV for i in range(3)]
+    elif which == "booth":  # the 9 held-out full scans' bodies and poses, as a booth scanner sees them
+        out += [(f"{k}_booth_{i}", dataclasses.replace(by_name[f"{k}_points_{i}"][0], kind="booth"), by_name[f"{k}_points_{i}"][1])
+                for k in ("rest", "everyday", "wide") for i in range(3)]
     elif which == "single":
         for s0 in (5000, 6000, 6003) + DEV[1:] + (6500,):
             out += [(f"everyday_partial_{i}", by_name[f"everyday_partial_{i}"][0], by_name[f"everyday_partial_{i}"][1] + s0 - 5000)

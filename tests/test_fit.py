@@ -113,9 +113,9 @@ def test_blend_skinning_is_annys_with_its_gradients(anny, batch, subset):
 
 @pytest.mark.parametrize("batch, subset", [(1, False), (3, False), (2, True)])
 def test_rest_model_is_annys_with_its_gradient(anny, batch, subset):
-    """rest_model (its phenotype Jacobian from forward differences, exact where Anny is multilinear)
+    """rest_model (its phenotype Jacobian from finite differences, exact where Anny is multilinear)
     gives Anny's own rest vertices and bones and autograd's gradient through Anny's operations, also
-    at the top of the phenotype range (where the difference steps backwards) and on a vertex subset."""
+    at the ends of the phenotype range, on an anchor, and on a vertex subset."""
     from meshreg import body
     from meshreg.anny_fit import fit_vertices
     from meshreg.anny_params import rest_model
@@ -124,7 +124,7 @@ def test_rest_model_is_annys_with_its_gradient(anny, batch, subset):
     gen = torch.Generator().manual_seed(6)
     idx = fit_vertices(3000) if subset else None
     ph = torch.rand(batch, 6, generator=gen, dtype=torch.float64)
-    ph[0, 1] = 1.0
+    ph[0, 1], ph[0, 2], ph[-1, 3] = 1.0, 0.0, 0.5  # the range's ends, and an anchor (the slope below it, as Anny's)
     ph.requires_grad_()
     sel = slice(None) if idx is None else torch.as_tensor(idx)
     w_v = torch.randn(batch, m.template_vertices.shape[0], 3, generator=gen, dtype=torch.float64)[:, sel]

@@ -30,6 +30,27 @@ def test_partial_scan_is_one_sided(anny):
     np.testing.assert_allclose(part.gt, full.gt)
 
 
+def test_booth_scan_misses_soles_top_and_occluded_parts(anny):
+    """A booth scan (8 horizontal cameras around the body) covers the body all round, as a full scan,
+    but not the soles or the top of the head (surfaces facing down or up), where a full scan does; the
+    sides it sees all round."""
+    from scipy.spatial import cKDTree
+
+    from meshreg import body, geometry
+    from meshreg.methods.hybrid import one_sidedness
+
+    opts = dict(n_points=20000, noise_mm=0.0)
+    full = synth.body_case(9, synth.SynthOptions(kind="points", **opts))
+    booth = synth.body_case(9, synth.SynthOptions(kind="booth", **opts))
+    np.testing.assert_allclose(booth.gt, full.gt)
+    assert len(booth.scan.points) == 20000 and one_sidedness(booth.scan.normals) < 0.1
+    up_or_down = lambda c: int((np.abs(c.scan.normals[:, 2]) > 0.95).sum())  # soles, top of the head, shoulders
+    assert up_or_down(full) > 200 and up_or_down(booth) == 0
+    gt = booth.gt
+    side = np.abs(geometry.vertex_normals(gt, body.faces())[:, 2]) < 0.3  # what the cameras face
+    assert (cKDTree(booth.scan.points).query(gt[side])[0] < 0.01).mean() > 0.9
+
+
 def test_remeshed_has_other_topology(anny):
     case = synth.body_case(7, synth.SynthOptions(kind="mesh"))
     assert case.scan.is_mesh and len(case.scan.points) != 13718

@@ -222,13 +222,13 @@ def rest_model(phenotype, vertices: np.ndarray | None = None) -> dict:
     return {"rest_vertices": rest_v, "rest_bone_heads": poses[..., :3, 3], "rest_bone_poses": poses}
 
 
-PHENOTYPE_STEP = 1e-5  # the forward difference of _RestShape's Jacobian (exact: Anny is multilinear in each cell)
+PHENOTYPE_STEP = 1e-5  # the finite difference of _RestShape's Jacobian (exact: Anny is multilinear in each cell)
 
 
 class _RestShape(torch.autograd.Function):
     """Phenotypes (B, 6) -> (blendshape coefficients (B, C), rest vertices (B, K, 3)) = template +
     coefficients @ blendshapes. Anny's coefficients are piecewise multilinear in the phenotype, so
-    a forward difference in each coordinate is their exact derivative (to 1e-11 inside a cell): the
+    a finite difference in each coordinate is their exact derivative (to 1e-11 inside a cell): the
     forward pass evaluates the coefficients of the 7 phenotypes (B, 7 of them) together without
     autograd's bookkeeping of Anny's ~200 small operations, and keeps their Jacobian (B, 6, C)."""
 
@@ -238,7 +238,9 @@ class _RestShape(torch.autograd.Function):
 
         m = body.anny_model()
         b, n_ph = phenotype.shape
-        step = torch.where(phenotype + PHENOTYPE_STEP <= 1.0, PHENOTYPE_STEP, -PHENOTYPE_STEP)  # (B, 6)
+        # backward differences (forward ones at 0): at an anchor this is the slope of the segment below,
+        # as Anny's own derivative (its interpolation puts a value on an anchor into the segment below)
+        step = torch.where(phenotype - PHENOTYPE_STEP >= 0.0, -PHENOTYPE_STEP, PHENOTYPE_STEP)  # (B, 6)
         batch = torch.cat([phenotype[:, None], phenotype[:, None] + torch.diag_embed(step)], 1).reshape(-1, n_ph)
         _, ph, lc, fa = m.get_tensor_inputs(None, batch, None, None)
         c = m._get_phenotype_blendshape_coefficients(ph, lc, fa).reshape(b, n_ph + 1, -1)  # (B, 7, C)

@@ -116,7 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("synth", help="make a synthetic scan with ground truth")
     s.add_argument("out_dir")
     s.add_argument("--family", default="body", choices=["body", "ellipsoid", "metaballs"])
-    s.add_argument("--kind", default="points", choices=["points", "mesh", "partial"])
+    s.add_argument("--kind", default="points", choices=["points", "mesh", "partial", "booth"])
     s.add_argument("--pose", default="rest", help="rest, everyday, wide, or a wideness in [0, 1]")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--points", type=int, default=60_000)

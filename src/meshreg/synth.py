@@ -15,7 +15,9 @@ import numpy as np
 from meshreg import geometry
 from meshreg.scan import Scan
 
-KINDS = ("points", "mesh", "partial")
+KINDS = ("points", "mesh", "partial", "booth")
+BOOTH_CAMERAS = 8  # kind "booth": horizontal orthographic cameras evenly around the body
+BOOTH_MIN_COS = 0.4  # ... each seeing the surface only within 66 degrees of face-on
 
 
 @dataclasses.dataclass
@@ -32,7 +34,7 @@ class SynthCase:
 
 @dataclasses.dataclass
 class SynthOptions:
-    kind: str = "points"  # points | mesh | partial
+    kind: str = "points"  # points | mesh | partial | booth (what 8 cameras around the body see)
     n_points: int = 60_000
     wideness: float = 0.0  # 0 rest pose, ~0.35 everyday, 1.0 wide
     random_phenotype: bool = True
@@ -101,8 +103,16 @@ def _scan_geometry(verts, faces, opts: SynthOptions, rng):
     n = opts.n_points if opts.kind == "points" else opts.n_points * 3
     pts, fid, _ = geometry.sample_surface(verts, faces, n, rng)
     nrm = geometry.face_normals(verts, faces)[fid]
-    if opts.kind == "partial":
-        keep = visible_from(pts, nrm, rng.uniform(-180, 180))
+    if opts.kind in ("partial", "booth"):
+        if opts.kind == "partial":
+            keep = visible_from(pts, nrm, rng.uniform(-180, 180))
+        else:  # a booth scanner: 8 horizontal cameras around the body, none seeing at grazing angles, so
+            first = rng.uniform(0, 45)  # the soles, the top of the head and the occluded parts (armpits,
+            keep = np.zeros(len(pts), bool)  # crotch, between the legs) are missing
+            for k in range(BOOTH_CAMERAS):
+                a = np.deg2rad(first + 360.0 * k / BOOTH_CAMERAS)
+                facing = nrm @ np.array([np.cos(a), np.sin(a), 0.0]) > BOOTH_MIN_COS
+                keep |= visible_from(pts, nrm, np.rad2deg(a)) & facing
         pts, nrm = pts[keep], nrm[keep]
         if len(pts) > opts.n_points:
             sel = rng.choice(len(pts), opts.n_points, replace=False)
