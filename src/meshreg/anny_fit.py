@@ -3,7 +3,8 @@
 A registration gives dense correspondences: vertex i of the target is Anny's vertex i. The fit
 minimises a robust (Cauchy) distance between Anny's posed vertices and the target's, weighted
 by the registration's confidence, in three stages, each by L-BFGS through Anny's
-differentiable skinning (~10 ms per evaluation with the gradient on this CPU):
+differentiable model (~9 ms per evaluation with the gradient on this CPU, ~6 ms on a
+3,000-vertex subset; :mod:`meshreg.kinematics`, :func:`meshreg.anny_params.rest_model`):
 
 1. global: placement, then phenotype (Gauss-Newton) and pose (per-bone Procrustes), alternated;
 2. limbs: + the spine, neck, head, arms and legs (the bones with joint limits);

@@ -9,6 +9,12 @@ Pose: Anny's ``local-ref`` parameterisation as rotation vectors (J, 3), world-al
 rest (x flexion, y ab/adduction, z twist; see :mod:`meshreg.poses`). Bone 0 (the root) stays
 at identity here; the global placement is ``rotation`` (3,) rotation vector and ``translation``
 (3,) metres, which is the same as putting that rigid transform in the root's slot.
+
+:func:`forward` is the fits' differentiable body, Anny's own computation in three parts with their
+gradients written out (autograd's bookkeeping of Anny's ~1,000 small operations was most of an
+evaluation): the rest model (:func:`rest_model`: blendshapes, then the rest bones), the kinematics
+(:mod:`meshreg.kinematics`) and the skinning (:func:`meshreg.skinning.blend_skinning`); each equals
+Anny's to 1e-14 with the same gradients (``tests/test_fit.py``).
 """
 from __future__ import annotations
 
@@ -204,8 +210,9 @@ def rest_model(phenotype, vertices: np.ndarray | None = None) -> dict:
 
     ``vertices``: indices (K,) of the vertices wanted; rest_vertices is then (B, K, 3), computed
     on those alone (the blendshapes are most of the rest model's cost), the bones exactly as Anny's.
-    Differentiable: the blendshape coefficients and the vertices come from :class:`_RestShape`
-    (their phenotype Jacobian formed in the forward pass), the bones by autograd from the coefficients.
+    Differentiable, with the gradients written out: the blendshape coefficients and the vertices from
+    :class:`_RestShape` (the coefficients' phenotype Jacobian formed in the forward pass), the bones
+    from :class:`_RestBones`.
     """
     from meshreg import body
 
@@ -262,7 +269,7 @@ class _RestBones(torch.autograd.Function):
     orientation: heads = template + coefficients @ head blendshapes, orientations = the rotation
     nearest template + coefficients @ orientation blendshapes (roma's ``special_procrustes``; here by
     SVD, with the polar factor's analytic derivative and roma's damping), the root's at identity when
-    the model says so. In numpy: autograd's bookkeeping of the same was 1.3 ms of an evaluation."""
+    the model says so. In numpy: 0.7 ms with the gradient, against 1.7 ms through roma and autograd."""
 
     @staticmethod
     def forward(ctx, coeffs):
