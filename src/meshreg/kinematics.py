@@ -3,7 +3,7 @@
 The same chain as Anny's ``get_bone_transforms`` (``anny.utils.kinematics.forward_kinematic``), in
 numpy, level by level down the kinematic tree, with the gradient written out: Anny's version
 records ~150 small autograd operations per call, which made it a third of a fit's evaluation
-(3.1 ms with its backward on this CPU, against ~0.8 ms here). Notation as Anny's, per bone c with
+(3.0 ms with its backward on this CPU, against ~1.5 ms here; `benchmarks/eval_speed.py`). Notation as Anny's, per bone c with
 parent p:
 
 - rest pose P_c = [R_c | h_c]; reference orientation U_c (a constant of the model);
