@@ -46,32 +46,49 @@ def case_list(which: str) -> list:
     return out
 
 
+def warm_up():
+    """One small registration first, so that no case pays for the process's start-up."""
+    from meshreg.api import register
+
+    register(body_case(1, SynthOptions(kind="points", n_points=20_000)).scan, method="nicp")
+
+
+def run_case(name: str, opts, seed: int) -> dict:
+    """The hybrid on one case: its row (V2V, seconds, the hybrid's choices, timings, fit quality)."""
+    from meshreg.api import register
+
+    case = body_case(seed, opts, name)
+    t = time.perf_counter()
+    reg = register(case.scan, method="hybrid")
+    sec = time.perf_counter() - t
+    a = reg.info["prealign"]
+    return {"case": name, "seed": seed, "v2v_mean_mm": round(metrics.v2v(reg.vertices, case.gt, 1.0)["v2v_mean_mm"], 2),
+            "seconds": round(sec, 1), "limb_repairs": a.get("limb_repairs"), "choice": a.get("hybrid_choice"),
+            "timings": {k: round(v, 2) for k, v in reg.timings.items()}, "fit_quality": reg.info.get("fit_quality"),
+            "hybrid_scores": a.get("hybrid_scores"), "scores_are": a.get("scores_are"), "one_sidedness": a.get("scan_one_sidedness")}
+
+
+def summarise(rows: list) -> dict:
+    """Mean and median V2V, how many within 15 and 30 mm, median and total seconds."""
+    v = np.array([r["v2v_mean_mm"] for r in rows])
+    s = np.array([r["seconds"] for r in rows])
+    return {"cases": len(rows), "mean_mm": round(float(v.mean()), 2), "median_mm": round(float(np.median(v)), 2),
+            "within_15mm": int((v <= 15).sum()), "within_30mm": int((v <= 30).sum()),
+            "median_s": round(float(np.median(s)), 1), "total_s": round(float(s.sum()), 1)}
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--set", default="full")
     ap.add_argument("--json")
     args = ap.parse_args()
-    from meshreg.api import register
-
-    register(body_case(1, SynthOptions(kind="points", n_points=20_000)).scan, method="nicp")  # warm-up
+    warm_up()
     rows = []
     for name, opts, seed in case_list(args.set):
-        case = body_case(seed, opts, name)
-        t = time.perf_counter()
-        reg = register(case.scan, method="hybrid")
-        sec = time.perf_counter() - t
-        a = reg.info["prealign"]
-        row = {"case": name, "seed": seed, "v2v_mean_mm": round(metrics.v2v(reg.vertices, case.gt, 1.0)["v2v_mean_mm"], 2),
-               "seconds": round(sec, 1), "limb_repairs": a.get("limb_repairs"), "choice": a.get("hybrid_choice"),
-               "timings": {k: round(v, 2) for k, v in reg.timings.items()}, "fit_quality": reg.info.get("fit_quality"),
-               "hybrid_scores": a.get("hybrid_scores"), "scores_are": a.get("scores_are"), "one_sidedness": a.get("scan_one_sidedness")}
+        row = run_case(name, opts, seed)
         rows.append(row)
         print(seed, name, row["v2v_mean_mm"], row["seconds"], row["limb_repairs"], flush=True)
-    v = np.array([r["v2v_mean_mm"] for r in rows])
-    s = np.array([r["seconds"] for r in rows])
-    summary = {"cases": len(rows), "mean_mm": round(float(v.mean()), 2), "median_mm": round(float(np.median(v)), 2),
-               "within_15mm": int((v <= 15).sum()), "within_30mm": int((v <= 30).sum()),
-               "median_s": round(float(np.median(s)), 1), "total_s": round(float(s.sum()), 1)}
+    summary = summarise(rows)
     print(summary)
     if args.json:
         with open(args.json, "w") as f:

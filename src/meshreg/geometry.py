@@ -78,17 +78,17 @@ def camera_of(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def visible_from(points: np.ndarray, normals: np.ndarray, view: np.ndarray, right: np.ndarray, up: np.ndarray,
-                 pixel: float) -> np.ndarray:
+                 pixel: float, min_cos: float = 0.05) -> np.ndarray:
     """(N,) bool: the points (N, 3) an orthographic camera looking along -``view`` sees (image axes
     ``right``, ``up``; all unit (3,)): in each ``pixel``-sized cell (a z-buffer) the front-most, those
-    within 1.5 cells of it whose normals (N, 3) face the camera."""
+    within 1.5 cells of it whose normals (N, 3) face the camera (cosine above ``min_cos``)."""
     depth = points @ view  # larger = closer to the camera
     u = np.floor(points @ right / pixel).astype(np.int64)
     w = np.floor(points @ up / pixel).astype(np.int64)
     key = (u - u.min()) * (w.max() - w.min() + 1) + (w - w.min())
     front = np.full(key.max() + 1, -np.inf)
     np.maximum.at(front, key, depth)
-    return (depth > front[key] - 1.5 * pixel) & (normals @ view > 0.05)
+    return (depth > front[key] - 1.5 * pixel) & (normals @ view > min_cos)
 
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:

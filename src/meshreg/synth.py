@@ -106,13 +106,13 @@ def _scan_geometry(verts, faces, opts: SynthOptions, rng):
     if opts.kind in ("partial", "booth"):
         if opts.kind == "partial":
             keep = visible_from(pts, nrm, rng.uniform(-180, 180))
-        else:  # a booth scanner: 8 horizontal cameras around the body, none seeing at grazing angles, so
-            first = rng.uniform(0, 45)  # the soles, the top of the head and the occluded parts (armpits,
-            keep = np.zeros(len(pts), bool)  # crotch, between the legs) are missing
+        else:  # a booth scanner: cameras around the body, none seeing at grazing angles, so the soles, the
+            # top of the head and the occluded parts (armpits, crotch, between the legs) are missing
+            step = 360.0 / BOOTH_CAMERAS
+            first = rng.uniform(0, step)
+            keep = np.zeros(len(pts), bool)
             for k in range(BOOTH_CAMERAS):
-                a = np.deg2rad(first + 360.0 * k / BOOTH_CAMERAS)
-                facing = nrm @ np.array([np.cos(a), np.sin(a), 0.0]) > BOOTH_MIN_COS
-                keep |= visible_from(pts, nrm, np.rad2deg(a)) & facing
+                keep |= visible_from(pts, nrm, first + step * k, min_cos=BOOTH_MIN_COS)
         pts, nrm = pts[keep], nrm[keep]
         if len(pts) > opts.n_points:
             sel = rng.choice(len(pts), opts.n_points, replace=False)
@@ -121,15 +121,16 @@ def _scan_geometry(verts, faces, opts: SynthOptions, rng):
     return pts, nrm, None
 
 
-def visible_from(points, normals, azimuth_deg: float, pixel: float = 0.008) -> np.ndarray:
+def visible_from(points, normals, azimuth_deg: float, pixel: float = 0.008, min_cos: float = 0.05) -> np.ndarray:
     """(N,) bool: points seen by an orthographic camera looking horizontally from ``azimuth``.
 
-    A z-buffer over ``pixel``-sized cells keeps the front-most points of each cell.
+    A z-buffer over ``pixel``-sized cells keeps the front-most points of each cell, of those the
+    ones facing the camera (cosine above ``min_cos``).
     """
     a = np.deg2rad(azimuth_deg)
     view = np.array([np.cos(a), np.sin(a), 0.0])  # camera direction of gaze is -view
     right = np.array([-np.sin(a), np.cos(a), 0.0])
-    return geometry.visible_from(points, normals, view, right, np.array([0.0, 0.0, 1.0]), pixel)
+    return geometry.visible_from(points, normals, view, right, np.array([0.0, 0.0, 1.0]), pixel, min_cos)
 
 
 def _add_floor(pts, nrm, verts, rng, density=20000):
