@@ -101,6 +101,16 @@ def test_hostile_options_and_side_files(tmp_path, rng):
         assert not (tmp_path / "o.ply").exists(), name
 
 
+def test_synth_refuses_bad_options(tmp_path):
+    """`meshreg synth` with too few points or a negative count or size: exit 2, one line, nothing written."""
+    for extra in (["--points", "0"], ["--kind", "booth", "--points", "-5"], ["--stray", "-1"], ["--landmarks", "-2"],
+                  ["--noise-mm", "-1"], ["--noise-mm", "nan"], ["--offset", "-0.5"]):
+        out = tmp_path / "out"
+        rc, err = _cli(["synth", str(out)] + extra)
+        assert rc == 2 and err.count("\n") == 1 and err.startswith("meshreg: error:"), (extra, rc, err)
+        assert not out.exists(), extra
+
+
 def test_degenerate_and_nonmanifold_faces_are_fixed(tmp_path):
     """Collapsed faces are dropped and a non-manifold fin is accepted: registration runs."""
     import trimesh

@@ -449,6 +449,11 @@ def cmd_synth(args) -> int:
     from meshreg.scan import Scan, save_scan
 
     yaw = None if args.yaw == "random" else _float(args.yaw, "--yaw")
+    if args.points < 100:
+        raise MeshregError(f"--points must be at least 100; got {args.points}")
+    for flag, value in (("--stray", args.stray), ("--landmarks", args.landmarks), ("--noise-mm", args.noise_mm), ("--offset", args.offset)):
+        if not value >= 0:  # also NaN
+            raise MeshregError(f"{flag} must be at least 0; got {value}")
     fmt = args.format or ("ply" if args.kind != "mesh" else "obj")
     if args.kind == "mesh" and fmt in ("xyz", "npy", "txt"):
         raise MeshregError(f"--format {fmt} cannot hold a mesh; use ply, obj, off, stl or npz")
