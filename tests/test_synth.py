@@ -75,6 +75,35 @@ def test_cleaning_removes_floor_and_stray(anny):
     assert tg.points[:, 2].min() > case.gt[:, 2].min() - 0.005
 
 
+def test_floor_is_found_under_stray_points_and_takes_only_the_soles_last_millimetres(anny):
+    """Stray points below the floor (here 10% of the scan, in a box 30 cm larger than the body)
+    once hid it (nothing was removed, and the fit went 4.6 -> 25.9 mm on an everyday pose); a floor
+    tilted 2 degrees is a plane too; the cut once took the bottom 43 mm of the feet with it."""
+    from scipy.spatial import cKDTree
+
+    from meshreg.prepare import make_frame, prepare_target
+    from meshreg.scan import Scan
+
+    t = np.radians(2.0)
+    tilt = np.array([[1, 0, 0], [0, np.cos(t), -np.sin(t)], [0, np.sin(t), np.cos(t)]])
+    for seed, floor, rot in ((9, True, np.eye(3)), (10, True, tilt), (11, False, np.eye(3))):
+        case = synth.body_case(seed, synth.SynthOptions(kind="points", n_points=20000, floor=floor, stray=2000,
+                                                        wideness=0.5, yaw_deg=None))
+        scan = Scan(points=case.scan.points @ rot.T, normals=case.scan.normals @ rot.T)
+        tg = prepare_target(scan, make_frame(scan))
+        if not floor:
+            assert tg.removed["floor"] == 0
+            continue
+        assert tg.removed["floor"] > 15000  # the synthetic floor has ~20k points
+        feet = case.gt[case.gt[:, 2] < case.gt[:, 2].min() + 0.05] @ rot.T
+        _, near = cKDTree(tg.points).query(feet, distance_upper_bound=0.01)
+        kept = near < len(tg.points)
+        sole = feet[:, 2] < np.quantile(feet[:, 2], 0.1)
+        assert kept[~sole].mean() > 0.97  # the feet stay, all but their bottom few millimetres
+        low = tg.points[:, 2] < feet[:, 2].min() - 0.01
+        assert low.sum() < 0.002 * len(tg.points)  # nothing of the floor (or below it) is left
+
+
 def test_families():
     v, f = synth.ellipsoid((0.29, 0.12, 0.12))
     np.testing.assert_allclose(np.ptp(v, axis=0) / 2, [0.29, 0.12, 0.12], rtol=1e-6)

@@ -202,29 +202,43 @@ def _mesh_samples(pts, faces, count, rng):
 
 
 def _floor_mask(pts: np.ndarray, size: float) -> np.ndarray:
-    """Points on a horizontal plane at the bottom that spreads wider than the body above it."""
+    """Points (N, 3) on a floor under the body (a plane within ~6 degrees of horizontal that spreads
+    wider than the body above it), and any below it. The floor is looked for at the densest
+    1%-of-size height among the lower half of the points (stray points below the floor cannot move
+    it), then fitted as a plane to the points near that height, robustly; its thickness is their
+    spread, so that only the soles' last few millimetres go with it. ``size``: the scan's extent, used
+    only when smaller than that of its central 98%."""
     z = pts[:, 2]
-    lo = np.quantile(z, 0.001)
+    size = min(size, float(np.ptp(np.quantile(pts, [0.01, 0.99], axis=0), axis=0).max()))
     band = 0.01 * size
-    hist_edges = np.arange(lo - band, lo + 0.15 * size, band)
-    counts, edges = np.histogram(z, bins=hist_edges)
-    if len(counts) == 0:
-        return np.zeros(len(pts), bool)
-    j = int(np.argmax(counts[: max(1, len(counts) // 2)]))
-    z0 = 0.5 * (edges[j] + edges[j + 1])
-    layer = np.abs(z - z0) < band
-    above = z > z0 + 0.1 * size
-    if layer.sum() < 0.02 * len(pts) or above.sum() < 10:
-        return np.zeros(len(pts), bool)
+    nothing = np.zeros(len(pts), bool)
+    if not size > 0:
+        return nothing
+    counts, edges = np.histogram(z, bins=np.arange(z.min() - band, np.median(z) + 2 * band, band))
+    j = int(np.argmax(counts))
+    near = np.flatnonzero(np.abs(z - 0.5 * (edges[j] + edges[j + 1])) < 2 * band)
+    if len(near) < 0.02 * len(pts):
+        return nothing
+    a = np.c_[pts[near, :2], np.ones(len(near))]
+    inl = np.ones(len(near), bool)
+    for _ in range(4):  # least squares on the inliers, the inliers by the residuals' robust spread
+        coef = np.linalg.lstsq(a[inl], z[near][inl], rcond=None)[0]
+        res = z[near] - a @ coef
+        spread = 1.4826 * float(np.median(np.abs(res[inl])))
+        inl = np.abs(res) < max(3.0 * spread, 0.001 * size)
+    h = z - pts[:, :2] @ coef[:2] - coef[2]  # height above the plane
+    layer, above = np.abs(h) < max(3.0 * spread, 0.001 * size), h > 0.1 * size
+    flat = spread < 0.25 * band and np.linalg.norm(coef[:2]) < 0.1
+    if not flat or layer.sum() < 0.02 * len(pts) or above.sum() < 10:
+        return nothing
     # a floor reaches well beyond the horizontal footprint of what stands on it
     body_xy = pts[above, :2]
     c = np.median(body_xy, axis=0)
     r_body = np.quantile(np.linalg.norm(body_xy - c, axis=1), 0.98)
     r_layer = np.quantile(np.linalg.norm(pts[layer, :2] - c, axis=1), 0.9)
-    flat = np.std(z[layer]) < 0.5 * band
-    if r_layer > 1.3 * r_body and flat:
-        return z < z0 + 1.5 * band
-    return np.zeros(len(pts), bool)
+    if r_layer > 1.3 * r_body:
+        return h < max(4.0 * spread, 0.002 * size)
+    return nothing
 
 
 def _stray_mask(pts: np.ndarray, keep: np.ndarray, size: float) -> np.ndarray:
