@@ -204,3 +204,27 @@ def test_fit_quality_flags_a_body_that_misses_the_scan(anny):
     bad = fit_quality(turned, case.scan.points, "anny")
     assert bad["suspect"] and bad["fit_score_mm"] > 15, bad
     assert "suspect" not in fit_quality(turned, case.scan.points, "mesh")
+
+
+def test_fit_quality_means_the_same_on_a_sparse_scan(anny):
+    """The report's fit_score less what sparse sampling adds (``sampling_excess``): the scan's own body
+    scores within 1.5 mm at 2,000 points (random, or on a voxel grid) and at 40,000, where the raw
+    fit_score differs by 6-9 mm and flags a perfect fit as suspect; a wrong body stays suspect."""
+    from meshreg import geometry
+    from meshreg.api import fit_quality, fit_score, sampling_excess
+    from meshreg.synth import SynthOptions, body_case
+
+    dense = body_case(4, SynthOptions(kind="points", wideness=0.35, noise_mm=3.0, n_points=200_000))
+    ref = fit_quality(dense.gt, dense.scan.points[:40_000], "anny")["fit_score_mm"]
+    assert sampling_excess(dense.scan.points[:40_000]) == 0.0
+    rng = np.random.default_rng(0)
+    grid = geometry.voxel_downsample(dense.scan.points, 0.03)
+    for pts in (dense.scan.points[rng.choice(200_000, 2000, replace=False)], dense.scan.points[grid]):
+        assert 1000 < len(pts) < 4000
+        raw = 1000.0 * fit_score(dense.gt, pts)
+        q = fit_quality(dense.gt, pts, "anny")
+        assert raw > ref + 5.0 and raw > 15.0  # uncorrected: a perfect fit would be suspect
+        assert abs(q["fit_score_mm"] - ref) < 1.5 and not q["suspect"], (q, ref, raw)
+        c = dense.gt.mean(0)
+        turned = (dense.gt - c) @ np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]).T + c
+        assert fit_quality(turned, pts, "anny")["suspect"]

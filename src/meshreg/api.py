@@ -183,22 +183,64 @@ SUSPECT_FIT_MM = 15.0  # Anny body: fit_score above this explains the scan poorl
 
 
 def fit_quality(vertices: np.ndarray, points: np.ndarray, template_name: str) -> dict:
-    """The report's ``fit_quality``: ``fit_score_mm`` (:func:`fit_score`, canonical mm) and, on the
-    Anny body template (the one it is calibrated for), ``suspect``: the fit explains the scan poorly."""
-    score = 1000.0 * fit_score(vertices, points)
+    """The report's ``fit_quality``: ``fit_score_mm`` (:func:`fit_score`, canonical mm, less what a
+    scan sparser than ``SCORE_POINTS`` adds: :func:`sampling_excess`) and, on the Anny body template
+    (the one it is calibrated for), ``suspect``: the fit explains the scan poorly. Without that
+    correction a perfect fit scored 18-20 mm on a 2,000-point scan (suspect) against 10-12 at 40,000."""
+    score = 1000.0 * (fit_score(vertices, points) - _scan_index(points)[1])
     out = {"fit_score_mm": round(score, 2)}
     if template_name == "anny":
         out["suspect"] = bool(score > SUSPECT_FIT_MM)
     return out
 
 
+SCORE_POINTS = 40_000  # the scan density the report's fit_score is calibrated at (prepare_target's max_points)
+SAMPLING_SCALE = 0.37  # the closest 80% fit-to-scan distances of a perfect fit, in units of the scan's point spacing
+
+
 def fit_score(vertices: np.ndarray, points: np.ndarray, seen: np.ndarray | None = None) -> float:
     """How well a fit (V, 3) explains target points (N, 3): mean scan-to-fit distance plus the
     mean of the closest 80% fit-to-scan distances (unseen parts of a partial scan are ignored),
-    those of the vertices ``seen`` (V,) bool alone if given."""
+    those of the vertices ``seen`` (V,) bool alone if given. Sparser scans score higher
+    (:func:`sampling_excess`); the hybrid's thresholds see this raw score, which on scans of 2k-10k
+    points runs more of its repair: measured on 14 such scans, judging them by the corrected score
+    instead made them 2.2x faster but 0.1-2.0 mm worse on 8 (better on none), so only the report's
+    :func:`fit_quality` is corrected."""
+    tree = _scan_index(points)[0]
     d_sf, _ = cKDTree(vertices).query(points, workers=-1)
-    d_fs, _ = cKDTree(points).query(vertices if seen is None else vertices[seen], workers=-1)
+    d_fs, _ = tree.query(vertices if seen is None else vertices[seen], workers=-1)
     return float(d_sf.mean() + np.sort(d_fs)[: int(0.8 * len(d_fs))].mean())
+
+
+def sampling_excess(points: np.ndarray, tree: cKDTree | None = None) -> float:
+    """What sampling points (N, 3) more sparsely than ``SCORE_POINTS`` adds to a perfect fit's
+    fit-to-scan term (m): a surface point's distance to the nearest sample grows as the spacing
+    ``s`` (from the 8th neighbour's distance, which hardly depends on whether the samples are random
+    or on a grid), so the excess is ``SAMPLING_SCALE * s * (1 - sqrt(N / SCORE_POINTS))``, 0 from
+    ``SCORE_POINTS`` up. Measured on everyday poses (3 mm noise), random and voxel-grid samples: the
+    truth scored 10.1-11.6 mm at 40k points and 17.8-20.2 / 14.2-16.2 / 12.3-14.2 mm at 2k / 5k / 10k;
+    less this excess 10.1-11.6 mm at every density and on both patterns."""
+    n = len(points)
+    if n >= SCORE_POINTS or n < 10:
+        return 0.0
+    r, _ = (tree or cKDTree(points)).query(points, k=9, workers=-1)
+    spacing = np.sqrt(np.pi / 8) * float(np.median(r[:, 8]))
+    return float(SAMPLING_SCALE * spacing * (1.0 - np.sqrt(n / SCORE_POINTS)))
+
+
+_SCANS: list = []  # [(points, its cKDTree, its sampling_excess)], the last few scans scored
+
+
+def _scan_index(points: np.ndarray) -> tuple[cKDTree, float]:
+    """(cKDTree, :func:`sampling_excess`) of points (N, 3), kept for the last 4 arrays scored (by
+    identity: a fit is scored against the same target many times; the arrays are never changed)."""
+    for p, tree, excess in _SCANS:
+        if p is points:
+            return tree, excess
+    tree = cKDTree(points)
+    _SCANS.insert(0, (points, tree, sampling_excess(points, tree)))
+    del _SCANS[4:]
+    return _SCANS[0][1], _SCANS[0][2]
 
 
 def view_score(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, normals: np.ndarray) -> float:
