@@ -204,7 +204,7 @@ def fit_score(vertices: np.ndarray, points: np.ndarray, seen: np.ndarray | None 
     those of the vertices ``seen`` (V,) bool alone if given. Sparser scans score higher
     (:func:`sampling_excess`); the hybrid's thresholds see this raw score, which on scans of 2k-10k
     points runs more of its repair: measured on 14 such scans, judging them by the corrected score
-    instead made them 2.2x faster but 0.1-2.0 mm worse on 8 (better on none), so only the report's
+    instead made them 2.4x faster (median) but 0.1-2.0 mm worse on 8 (better on none), so only the report's
     :func:`fit_quality` is corrected."""
     tree = _scan_index(points)[0]
     d_sf, _ = cKDTree(vertices).query(points, workers=-1)
