@@ -228,3 +228,18 @@ def test_fit_quality_means_the_same_on_a_sparse_scan(anny):
         c = dense.gt.mean(0)
         turned = (dense.gt - c) @ np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]).T + c
         assert fit_quality(turned, pts, "anny")["suspect"]
+
+
+def test_fit_score_sees_points_changed_in_place():
+    """fit_score keeps the KD-trees of the last scans it scored; an array changed in place is re-indexed."""
+    from scipy.spatial import cKDTree
+
+    from meshreg.api import fit_score
+
+    rng = np.random.default_rng(0)
+    v, p = rng.normal(size=(100, 3)), rng.normal(size=(50_000, 3))
+    before = fit_score(v, p)
+    p += 1.0
+    d_sf, _ = cKDTree(v).query(p)
+    d_fs = np.sort(cKDTree(p).query(v)[0])[:80]
+    assert fit_score(v, p) == pytest.approx(d_sf.mean() + d_fs.mean(), rel=1e-12) != before

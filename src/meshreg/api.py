@@ -228,19 +228,21 @@ def sampling_excess(points: np.ndarray, tree: cKDTree | None = None) -> float:
     return float(SAMPLING_SCALE * spacing * (1.0 - np.sqrt(n / SCORE_POINTS)))
 
 
-_SCANS: list = []  # [(points, its cKDTree, its sampling_excess)], the last few scans scored
+_SCANS: list = []  # [(points, a fingerprint of them, their cKDTree, their sampling_excess)], the last few scored
 
 
 def _scan_index(points: np.ndarray) -> tuple[cKDTree, float]:
-    """(cKDTree, :func:`sampling_excess`) of points (N, 3), kept for the last 4 arrays scored (by
-    identity: a fit is scored against the same target many times; the arrays are never changed)."""
-    for p, tree, excess in _SCANS:
-        if p is points:
+    """(cKDTree, :func:`sampling_excess`) of points (N, 3), kept for the last 4 arrays scored (a fit
+    is scored against the same target many times): found by identity, and by a fingerprint of ~100
+    of their rows, so that an array changed in place gets a new tree."""
+    mark = points[:: max(1, len(points) // 97)].tobytes()
+    for p, m, tree, excess in _SCANS:
+        if p is points and m == mark:
             return tree, excess
     tree = cKDTree(points)
-    _SCANS.insert(0, (points, tree, sampling_excess(points, tree)))
+    _SCANS.insert(0, (points, mark, tree, sampling_excess(points, tree)))
     del _SCANS[4:]
-    return _SCANS[0][1], _SCANS[0][2]
+    return _SCANS[0][2], _SCANS[0][3]
 
 
 def view_score(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, normals: np.ndarray) -> float:

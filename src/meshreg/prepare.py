@@ -214,7 +214,8 @@ def _floor_mask(pts: np.ndarray, size: float) -> np.ndarray:
     nothing = np.zeros(len(pts), bool)
     if not size > 0:
         return nothing
-    counts, edges = np.histogram(z, bins=np.arange(z.min() - band, np.median(z) + 2 * band, band))
+    mid = float(np.median(z))
+    counts, edges = np.histogram(z, bins=np.arange(max(z.min(), mid - 2 * size) - band, mid + 2 * band, band))
     j = int(np.argmax(counts))
     near = np.flatnonzero(np.abs(z - 0.5 * (edges[j] + edges[j + 1])) < 2 * band)
     if len(near) < 0.02 * len(pts):
@@ -226,6 +227,8 @@ def _floor_mask(pts: np.ndarray, size: float) -> np.ndarray:
         res = z[near] - a @ coef
         spread = 1.4826 * float(np.median(np.abs(res[inl])))
         inl = np.abs(res) < max(3.0 * spread, 0.001 * size)
+        if inl.sum() < 3:
+            return nothing
     h = z - pts[:, :2] @ coef[:2] - coef[2]  # height above the plane
     layer, above = np.abs(h) < max(3.0 * spread, 0.001 * size), h > 0.1 * size
     flat = spread < 0.25 * band and np.linalg.norm(coef[:2]) < 0.1
