@@ -1,13 +1,16 @@
 """The hybrid on a fixed set of synthetic cases, V2V and seconds per case: the set used to judge a change
 to the hybrid (it is chaotic: a change is judged on many cases, not one).
 
-    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|booth] [--json OUT]
+    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|booth|sparse|scenes] [--json OUT]
 
 Cases are :mod:`lvd_eval`'s (3 mm noise, any facing, 40k points): ``full``: the 9 held-out full scans
 (rest, everyday, wide; seeds 5000+) and the wide scans of the dev seeds 6000-6400 (15); ``single``: the
 held-out single views and those of the dev seeds 6000, 6003, 6100-6500 (21 more); ``booth``: the 9
 held-out full scans' bodies and poses seen by a booth scanner (``SynthOptions(kind="booth")``: 8 cameras
-around the body; no soles, no top of the head, no armpits or crotch).
+around the body; no soles, no top of the head, no armpits or crotch); ``sparse``: session 15's 14 sparse
+scans (2k / 5k / 10k points on everyday poses, 5k on wide, 3k at rest; seeds 7100+); ``scenes``: everyday
+poses (seeds 7100-7102) with a floor and 3,000 stray points, in millimetres 2 m off the origin, without
+normals, and remeshed.
 """
 from __future__ import annotations
 
@@ -41,6 +44,16 @@ def case_list(which: str) -> list:
         for s0 in (5000, 6000, 6003) + DEV[1:] + (6500,):
             out += [(f"everyday_partial_{i}", by_name[f"everyday_partial_{i}"][0], by_name[f"everyday_partial_{i}"][1] + s0 - 5000)
                     for i in range(3)]
+    elif which == "sparse":
+        base = SynthOptions(kind="points", noise_mm=3.0, yaw_deg=None)
+        grid = [(n, 0.35, s) for n in (2000, 5000, 10000) for s in (7100, 7101, 7102)]
+        grid += [(5000, 1.0, s) for s in (7110, 7111, 7112)] + [(3000, 0.0, s) for s in (7120, 7121)]
+        out += [(f"sparse_{n}_w{w:g}", dataclasses.replace(base, n_points=n, wideness=w), s) for n, w, s in grid]
+    elif which == "scenes":
+        base = SynthOptions(kind="points", n_points=40_000, wideness=0.35, noise_mm=3.0, yaw_deg=None)
+        scenes = {"floor_stray": dict(floor=True, stray=3000), "mm_offset": dict(units="mm", offset_m=2.0),
+                  "no_normals": dict(normals=False), "mesh": dict(kind="mesh")}
+        out += [(name, dataclasses.replace(base, **kw), s) for name, kw in scenes.items() for s in (7100, 7101, 7102)]
     else:
         raise SystemExit(f"unknown set {which}")
     return out
@@ -62,7 +75,8 @@ def run_case(name: str, opts, seed: int) -> dict:
     reg = register(case.scan, method="hybrid")
     sec = time.perf_counter() - t
     a = reg.info["prealign"]
-    return {"case": name, "seed": seed, "v2v_mean_mm": round(metrics.v2v(reg.vertices, case.gt, 1.0)["v2v_mean_mm"], 2),
+    unit = {"m": 1.0, "cm": 0.01, "mm": 0.001}[case.meta["units"]]  # metres per unit of the scan (and of the truth)
+    return {"case": name, "seed": seed, "v2v_mean_mm": round(metrics.v2v(reg.vertices, case.gt, unit)["v2v_mean_mm"], 2),
             "seconds": round(sec, 1), "limb_repairs": a.get("limb_repairs"), "choice": a.get("hybrid_choice"),
             "timings": {k: round(v, 2) for k, v in reg.timings.items()}, "fit_quality": reg.info.get("fit_quality"),
             "hybrid_scores": a.get("hybrid_scores"), "scores_are": a.get("scores_are"), "one_sidedness": a.get("scan_one_sidedness")}
