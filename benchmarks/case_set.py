@@ -23,6 +23,7 @@ import numpy as np
 
 from lvd_eval import CASES
 from meshreg import metrics
+from meshreg.prepare import UNIT_SCALE
 from meshreg.synth import SynthOptions, body_case
 
 DEV = (6000, 6100, 6200, 6300, 6400)
@@ -75,7 +76,7 @@ def run_case(name: str, opts, seed: int) -> dict:
     reg = register(case.scan, method="hybrid")
     sec = time.perf_counter() - t
     a = reg.info["prealign"]
-    unit = {"m": 1.0, "cm": 0.01, "mm": 0.001}[case.meta["units"]]  # metres per unit of the scan (and of the truth)
+    unit = UNIT_SCALE[case.meta["units"]]  # metres per unit of the scan (and of the truth)
     return {"case": name, "seed": seed, "v2v_mean_mm": round(metrics.v2v(reg.vertices, case.gt, unit)["v2v_mean_mm"], 2),
             "seconds": round(sec, 1), "limb_repairs": a.get("limb_repairs"), "choice": a.get("hybrid_choice"),
             "timings": {k: round(v, 2) for k, v in reg.timings.items()}, "fit_quality": reg.info.get("fit_quality"),

@@ -13,6 +13,7 @@ import traceback
 import numpy as np
 
 from meshreg import metrics
+from meshreg.prepare import UNIT_SCALE
 from meshreg.synth import SynthOptions, body_case
 
 
@@ -51,7 +52,7 @@ def run_ours(case, method="hybrid") -> dict:
     t = time.perf_counter()
     reg = register(case.scan, method=method, landmarks=lm, units="auto")
     dt = time.perf_counter() - t
-    scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[case.meta["units"]]
+    scale = UNIT_SCALE[case.meta["units"]]
     out = metrics.v2v(reg.vertices, case.gt, scale, body.vertex_parts(), body.PART_NAMES)
     out.update(metrics.surface_distance(reg.vertices, reg.faces, case.scan.points, scale))
     out["seconds"] = dt
@@ -64,7 +65,7 @@ def run_peer(case, template_vertices, template_faces) -> dict:
     import trimesh
     from trimesh.registration import nricp_amberg
 
-    scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[case.meta["units"]]
+    scale = UNIT_SCALE[case.meta["units"]]
     pts = case.scan.points * scale  # the peer has no unit handling: give it metres
     src = template_vertices - template_vertices.mean(0) + pts.mean(0)
     source = trimesh.Trimesh(src, template_faces, process=False)

@@ -226,11 +226,12 @@ def _floor_mask(pts: np.ndarray, size: float) -> np.ndarray:
         coef = np.linalg.lstsq(a[inl], z[near][inl], rcond=None)[0]
         res = z[near] - a @ coef
         spread = 1.4826 * float(np.median(np.abs(res[inl])))
-        inl = np.abs(res) < max(3.0 * spread, 0.001 * size)
+        tol = max(3.0 * spread, 0.001 * size)  # the plane's thickness
+        inl = np.abs(res) < tol
         if inl.sum() < 3:
             return nothing
     h = z - pts[:, :2] @ coef[:2] - coef[2]  # height above the plane
-    layer, above = np.abs(h) < max(3.0 * spread, 0.001 * size), h > 0.1 * size
+    layer, above = np.abs(h) < tol, h > 0.1 * size
     flat = spread < 0.25 * band and np.linalg.norm(coef[:2]) < 0.1
     if not flat or layer.sum() < 0.02 * len(pts) or above.sum() < 10:
         return nothing
