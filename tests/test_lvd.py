@@ -195,10 +195,11 @@ def test_mirror_vertices_is_the_left_right_symmetry():
     assert (m[m] == np.arange(len(m))).mean() > 0.99
 
 
-def test_repair_uncrosses_crossed_legs():
+def test_repair_uncrosses_crossed_legs(monkeypatch):
     """A body fitted with its legs crossed (each leg on the other's place, as LVD does on some wide
     poses) is uncrossed by the repair's swap stage: the swapped body explains the scan better and
-    is nearer the truth."""
+    is nearer the truth. A stage that already ran on the same body and kept nothing is not run
+    again (its moves are deterministic): the second pass tries the leg swap only."""
     from types import SimpleNamespace
 
     from meshreg import anny_fit, body, geometry
@@ -219,9 +220,13 @@ def test_repair_uncrosses_crossed_legs():
     crossed = anny_fit.fit_correspondences(crossed_target, None, opts)
     scan = SimpleNamespace(points=truth[::3], normals=geometry.vertex_normals(truth, body.faces())[::3])
     s_crossed = fit_score(crossed.vertices(canonical=True), scan.points)
-    fixed, score, kept = hybrid.repair_limbs(crossed, s_crossed, scan, opts, Deadline(), stages=(hybrid.SWAPS,))
+    tried, move = [], hybrid.limb_move
+    monkeypatch.setattr(hybrid, "limb_move", lambda params, name, *a: tried.append(name) or move(params, name, *a))
+    stages = tuple((name,) for name in hybrid.SWAPS)  # legs, then arms
+    fixed, score, kept = hybrid.repair_limbs(crossed, s_crossed, scan, opts, Deadline(), stages=stages)
     err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1)[legs].mean()
     assert kept == ["legs swapped"] and score < 0.7 * s_crossed, (kept, score, s_crossed)
+    assert tried == ["legs swapped", "arms swapped", "legs swapped"], tried
     assert err(fixed) < 0.3 * err(crossed), (err(fixed), err(crossed), score, s_crossed)
 
 

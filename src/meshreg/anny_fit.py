@@ -402,7 +402,7 @@ def fit_joints(params: AnnyParams, target: np.ndarray, opts: FitOptions | None =
 
 def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.ndarray | None = None,
                    weights: np.ndarray | None = None, opts: FitOptions | None = None,
-                   deadline: Deadline | None = None, normals: np.ndarray | None = None) -> AnnyParams:
+                   deadline: Deadline | None = None, normals: np.ndarray | None = None, stop=None) -> AnnyParams:
     """ICP rounds of the parametric body on scan points (N, 3), canonical metres.
 
     Each round matches scan points to their nearest body vertices (point to point) and body
@@ -417,7 +417,8 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     head turning up to 33 degrees; now 3-13 mm). ``correspondences`` (V, 3) with ``weights`` (V,)
     (a registration's or LVD's) pull the body at first and fade out over ``scan_corr_rounds``.
     Measured on 6 held-out scans from an LVD start: 4 rounds point to point 19.8 mm after NICP,
-    12 rounds point to plane 10.5 mm.
+    12 rounds point to plane 10.5 mm. ``stop``: (round index, AnnyParams) -> bool, asked after each
+    round; True ends the refinement there (``info["scan_refinement"]`` then has fewer rounds).
     """
     from meshreg import geometry
     from meshreg.body import faces as body_faces
@@ -483,6 +484,8 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
         variables = ["u", "rot", "trans", "pose"] if r % opts.scan_shape_every == 0 else ["rot", "trans", "pose"]
         val = prob.run(loss, variables, everything, opts.scan_iters)
         history.append({"round": r, "loss": val, "matched_vertices": int(ok.sum())})
+        if stop is not None and r + 1 < opts.scan_rounds and stop(r, prob.params()):
+            break
     out = prob.params()
     out.info["scan_refinement"] = history
     return out

@@ -56,6 +56,7 @@ REPAIR_SCORE = 0.015  # metres: above this fit_score of the refined body (full s
 HEAD_REPAIR_SCORE = 0.010  # metres: above this fit_score of the refined body (full scans), its head is repaired
 REPAIR_PASSES = 3  # the repair's stages run again while a pass keeps a move, at most this many passes
 REPAIR_ROUNDS, REPAIR_VERTICES = 6, 3000  # the quick refinement that ranks a repair move (scan rounds, vertices the losses see)
+HOPELESS_ROUNDS, HOPELESS_RATIO = 1, 2.0  # a move scoring above this times the body's score after this many quick rounds is dropped
 VIEWS = ((0.0,), (180.0,), (180.0, 90.0, 270.0))  # degrees about the vertical, tried in turn while the fit is poor
 
 
@@ -155,7 +156,12 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
     """Repair of a refined body that explains the scan poorly: in each stage every move
     (:func:`limb_move`) is refined on the scan quickly (``REPAIR_ROUNDS`` rounds on ``REPAIR_VERTICES``
     vertices) and the best-explaining one, if better than the body, is refined fully and kept if it
-    is still better. The stages run again while a pass keeps a move (``REPAIR_PASSES`` at most: a
+    is still better. A move scoring above ``HOPELESS_RATIO`` times the body's score after
+    ``HOPELESS_ROUNDS`` quick round is dropped there (measured on the 47 full scans of ``case_set.py
+    --set full|booth|sparse``: after one round the stage winners scored at most 1.52 times it, and
+    149 of 602 losers above 2; 18% of the quick rounds saved, every choice the same). A stage that
+    already ran on the same body and kept nothing is skipped (its moves are deterministic, so it
+    would keep nothing again). The stages run again while a pass keeps a move (``REPAIR_PASSES`` at most: a
     forearm reset twice measured 42.6 -> 13.5 mm where once gave 42.6; ``FLIP`` runs in the first
     pass only; its own stage, since on a dev scan a leg swap that ranked better led to 323 mm where
     the flip led to 67.8). ``stages``: tuples of move names, default ``STAGES``; ``passes``: at most
@@ -166,17 +172,22 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
 
     judge = judge or (lambda v: fit_score(v, target.points))
     quick = dataclasses.replace(opts, scan_rounds=REPAIR_ROUNDS, vertex_subset=REPAIR_VERTICES)
-    kept = []
+    hopeless = lambda r, moved: r + 1 == HOPELESS_ROUNDS and judge(moved.vertices(canonical=True)) > HOPELESS_RATIO * score
+    kept, idle = [], {}  # idle: stage -> len(kept) when it last ran and kept nothing
     for k in range(passes):
         before = len(kept)
-        for stage in stages or STAGES:
+        for i, stage in enumerate(stages or STAGES):
+            if idle.get(i) == len(kept):  # it ran on this very body and kept nothing: it would again
+                continue
             best = None
             for name in stage:
                 if k and name == FLIP:  # flipping back later would undo it
                     continue
                 deadline.check("the limb repair")
                 moved = anny_fit.refine_to_scan(limb_move(params, name, quick, deadline), target.points, None, None,
-                                                quick, deadline, target.normals)
+                                                quick, deadline, target.normals, stop=hopeless)
+                if len(moved.info["scan_refinement"]) < quick.scan_rounds:  # dropped as hopeless
+                    continue
                 s = judge(moved.vertices(canonical=True))
                 if best is None or s < best[0]:
                     best = (s, moved, name)
@@ -186,6 +197,8 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
                 if s < score:
                     params, score = full, s
                     kept.append(best[2])
+                    continue
+            idle[i] = len(kept)
         if len(kept) == before:
             break
     return params, score, kept
