@@ -230,6 +230,32 @@ def test_repair_uncrosses_crossed_legs(monkeypatch):
     assert err(fixed) < 0.3 * err(crossed), (err(fixed), err(crossed), score, s_crossed)
 
 
+def test_refinement_stopped_early_is_the_shorter_refinement():
+    """``refine_to_scan``'s ``stop``, asked after each round, ends the refinement there: stopped after
+    its second round it is exactly the 2-round refinement (the repair drops its hopeless moves so,
+    and the moves it does not drop run as before)."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from meshreg import anny_fit, body, geometry
+    from meshreg.anny_params import AnnyParams
+    from meshreg.errors import Deadline
+
+    p = AnnyParams.neutral()
+    p.pose[body.bone_labels().index("upperarm01.L")] = [0.0, 0.0, 0.7]
+    truth = p.vertices(canonical=True)
+    scan = SimpleNamespace(points=truth[::3] + 0.01, normals=geometry.vertex_normals(truth, body.faces())[::3])
+    opts = anny_fit.FitOptions(scan_rounds=4, vertex_subset=3000)
+    asked = []
+    stopped = anny_fit.refine_to_scan(AnnyParams.neutral(), scan.points, None, None, opts, Deadline(), scan.normals,
+                                      stop=lambda r, params: asked.append(r) or r == 1)
+    short = anny_fit.refine_to_scan(AnnyParams.neutral(), scan.points, None, None, dataclasses.replace(opts, scan_rounds=2),
+                                    Deadline(), scan.normals)
+    assert asked == [0, 1] and len(stopped.info["scan_refinement"]) == 2
+    np.testing.assert_array_equal(stopped.vertices(canonical=True), short.vertices(canonical=True))
+    assert np.abs(stopped.vertices(canonical=True) - AnnyParams.neutral().vertices(canonical=True)).max() > 0.005  # it moved
+
+
 def test_repair_flips_a_body_fitted_facing_backwards():
     """A body fitted facing the wrong way (its skeleton mirrored onto the scan's, as a front-to-back
     confusion of LVD leaves it) is turned round by the repair's flip: the flipped body explains the
