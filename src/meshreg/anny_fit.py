@@ -417,8 +417,8 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     head turning up to 33 degrees; now 3-13 mm). ``correspondences`` (V, 3) with ``weights`` (V,)
     (a registration's or LVD's) pull the body at first and fade out over ``scan_corr_rounds``.
     Measured on 6 held-out scans from an LVD start: 4 rounds point to point 19.8 mm after NICP,
-    12 rounds point to plane 10.5 mm. ``stop``: (round index, AnnyParams) -> bool, asked after each
-    round; True ends the refinement there (``info["scan_refinement"]`` then has fewer rounds).
+    12 rounds point to plane 10.5 mm. ``stop``: (round index, AnnyParams) -> bool, asked after each round
+    but the last; True ends the refinement there (``info["scan_refinement"]`` then has fewer rounds).
     """
     from meshreg import geometry
     from meshreg.body import faces as body_faces
