@@ -256,6 +256,41 @@ def test_refinement_stopped_early_is_the_shorter_refinement():
     assert np.abs(stopped.vertices(canonical=True) - AnnyParams.neutral().vertices(canonical=True)).max() > 0.005  # it moved
 
 
+def test_full_scan_refinement_slides_further_per_round():
+    """The full scans' refinement (``hybrid.FULL_SCAN_REFINEMENT``: scan points matched to the body's
+    vertices point to plane as well, the robust scale and the matching reach annealed from 10 and 15 cm)
+    brings a body started at rest nearer a posed truth in the same rounds than point to point matching
+    with fixed scale (measured on 6 scans from LVD: after 12 rounds 9.8 -> 8.7 mm, 39.6 -> 23.8 mm,
+    94.2 -> 40.1 mm); with its options off the refinement is the one before."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from meshreg import anny_fit, body, geometry
+    from meshreg.anny_params import AnnyParams
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+
+    p = AnnyParams.neutral()
+    labels = body.bone_labels()
+    p.pose[labels.index("upperarm01.L")] = [0.0, 0.0, 0.6]
+    p.pose[labels.index("upperleg01.R")] = [-0.5, 0.0, 0.0]
+    p.pose[labels.index("spine02")] = [0.2, 0.1, 0.0]
+    truth = p.vertices(canonical=True)
+    rng = np.random.default_rng(0)
+    scan = SimpleNamespace(points=truth[::3] + rng.normal(size=truth[::3].shape) * 0.002,
+                           normals=geometry.vertex_normals(truth, body.faces())[::3])
+    err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1).mean()
+    old = anny_fit.FitOptions(scan_rounds=5, vertex_subset=3000)
+    new = dataclasses.replace(old, **{**hybrid.FULL_SCAN_REFINEMENT, "scan_rounds": 5})
+    before = anny_fit.refine_to_scan(AnnyParams.neutral(), scan.points, None, None, old, Deadline(), scan.normals)
+    after = anny_fit.refine_to_scan(AnnyParams.neutral(), scan.points, None, None, new, Deadline(), scan.normals)
+    start = err(AnnyParams.neutral())
+    assert err(after) < 0.8 * err(before) < 0.8 * start, (err(after), err(before), start)
+    off = dataclasses.replace(new, scan_plane_both=False, scan_sigma_start=0.0, scan_reach_start=0.0)
+    again = anny_fit.refine_to_scan(AnnyParams.neutral(), scan.points, None, None, off, Deadline(), scan.normals)
+    np.testing.assert_array_equal(again.vertices(canonical=True), before.vertices(canonical=True))
+
+
 def test_repair_flips_a_body_fitted_facing_backwards():
     """A body fitted facing the wrong way (its skeleton mirrored onto the scan's, as a front-to-back
     confusion of LVD leaves it) is turned round by the repair's flip: the flipped body explains the

@@ -35,7 +35,8 @@ class FitOptions:
     """iters: L-BFGS iterations per stage; sigma: robust scale (m); limit_weight: squared-hinge
     weight outside the joint limits (per rad^2); rest_weight: pull toward rest of the bones without
     limits; phenotype_prior: pull toward the mean phenotype; scan_rounds: ICP rounds on a scan;
-    offset_smooth: Laplacian weight of the Anny+D offsets."""
+    offset_smooth: Laplacian weight of the Anny+D offsets; scan_plane_both, scan_sigma_start,
+    scan_reach_start, scan_anneal: the scan refinement's matching (:func:`refine_to_scan`)."""
 
     iters: tuple = (15, 40, 200)
     alternations: int = 2
@@ -52,6 +53,10 @@ class FitOptions:
     scan_normal_match: bool = False  # scan refinement: match only points whose normals agree (the hybrid: single views)
     linear_rest: bool = False  # linearised rest model while the phenotype moves: faster, mixed accuracy (BENCHMARKS)
     vertex_subset: int = 0  # > 0: the losses see this many vertices (a fixed random subset), not all: faster
+    scan_plane_both: bool = False  # scan refinement: scan points to body vertices point to plane too (the hybrid: full scans)
+    scan_sigma_start: float = 0.0  # > sigma: the refinement's robust scale starts here (m), x scan_anneal a round, down to sigma
+    scan_reach_start: float = 0.0  # > SCAN_REACH: its body -> scan matching radius starts here (m), x scan_anneal a round
+    scan_anneal: float = 0.8
 
     def as_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
@@ -417,7 +422,13 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     head turning up to 33 degrees; now 3-13 mm). ``correspondences`` (V, 3) with ``weights`` (V,)
     (a registration's or LVD's) pull the body at first and fade out over ``scan_corr_rounds``.
     Measured on 6 held-out scans from an LVD start: 4 rounds point to point 19.8 mm after NICP,
-    12 rounds point to plane 10.5 mm. ``stop``: (round index, AnnyParams) -> bool, asked after each round
+    12 rounds point to plane 10.5 mm. With ``opts.scan_plane_both`` the scan points are matched to the
+    body's vertices point to plane too (along the body's normals, plus a tenth of point to point), so the
+    body slides along the scan in both matchings; ``opts.scan_sigma_start`` and ``scan_reach_start``
+    anneal the robust scale and the body -> scan matching radius (``SCAN_REACH``) from those values down,
+    by ``scan_anneal`` a round, so a limb farther off is still pulled in the first rounds (measured on 6
+    full scans from LVD, 12 rounds: body V2V 9.8 / 6.7 / 17.6 / 39.6 / 94.2 / 32.9 -> 8.7 / 5.4 / 16.4 /
+    23.8 / 40.1 / 21.5 mm; the body still moves after 36 rounds). ``stop``: (round index, AnnyParams) -> bool, asked after each round
     but the last; True ends the refinement there (``info["scan_refinement"]`` then has fewer rounds).
     """
     from meshreg import geometry
@@ -442,8 +453,10 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
         corr = (corr[0][sub], corr[1][sub])
     history = []
     faces = body_faces()
+    body_n = None  # (V, 3) the body's vertex normals this round (scan_plane_both)
     for r in range(opts.scan_rounds):
         deadline.check("the Anny fit (scan refinement)")
+        decay = opts.scan_anneal**r
         if match_normals:  # the normals and what the camera sees need the whole body
             if sub is None:
                 with torch.no_grad():
@@ -457,22 +470,29 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
             # nearest among the k nearest whose normals agree (no front-to-back matches)
             d_v, near_v = _compatible(cKDTree(v), pts, normals[pick], vn)
             d_b, near_p = _compatible(tree, v, vn, normals[pick])
-            ok = (d_b < 0.05) & camera_sees
+            ok = (d_b < SCAN_REACH) & camera_sees
         else:
             with torch.no_grad():
                 v = prob.body().numpy()
             d_v, near_v = cKDTree(v).query(pts, workers=2)  # scan -> body
             d_b, near_p = tree.query(v, workers=2)  # body -> scan
-            ok = d_b < 0.05
+            ok = d_b < max(SCAN_REACH, opts.scan_reach_start * decay)
+            if opts.scan_plane_both:
+                full_v = v if sub is None else prob.params().vertices(canonical=True)
+                body_n = torch.as_tensor(geometry.vertex_normals(full_v, faces)[slice(None) if sub is None else sub])
         seen = torch.as_tensor(np.flatnonzero(np.isfinite(d_v)))
         nv, npt = torch.as_tensor(near_v[seen.numpy()]), torch.as_tensor(near_p[ok])
         ok_t = torch.as_tensor(np.flatnonzero(ok))
-        sig = opts.sigma
+        sig = max(opts.sigma, opts.scan_sigma_start * decay)
 
         cw = opts.scan_corr_weight * max(0.0, 1.0 - r / max(1.0, opts.scan_corr_rounds))
 
         def loss(body):
-            e = _robust((body[nv] - p_t[seen]).square().sum(-1), sig).mean() if len(nv) else body.sum() * 0.0
+            if len(nv) and body_n is not None:  # point to plane along the body's normals
+                diff = body[nv] - p_t[seen]
+                e = _robust((diff * body_n[nv]).sum(-1).square() + 0.1 * diff.square().sum(-1), sig).mean()
+            else:
+                e = _robust((body[nv] - p_t[seen]).square().sum(-1), sig).mean() if len(nv) else body.sum() * 0.0
             if len(ok_t):
                 diff = body[ok_t] - p_t[npt]
                 r2 = diff.square().sum(-1) if n_t is None else (diff * n_t[npt]).sum(-1).square() + 0.1 * diff.square().sum(-1)
@@ -491,6 +511,7 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     return out
 
 
+SCAN_REACH = 0.05  # metres: body vertices farther than this from the scan are not matched to it (after any scan_reach_start)
 VIEW_PIXEL = 0.015  # metres: the cell of the single-view visibility test (Anny's vertices are 1-2 cm apart)
 
 

@@ -8,18 +8,23 @@
 2. Each prediction is explained by Anny's pose and phenotype (:mod:`meshreg.anny_fit`,
    confidence-weighted, robust): a body model cannot follow LVD's local errors.
 3. The better-explaining body (``fit_score`` on the scan) is refined on the scan's surface
-   (ICP rounds on the parametric body; on a single-view scan, :func:`one_sidedness`, only points
+   (ICP rounds on the parametric body; on a full scan ``FULL_SCAN_REFINEMENT``: 24 rounds, point to
+   plane both ways, the robust scale and reach annealed, which brings it much nearer the truth than
+   12 rounds matched point to point one way did; on a single-view scan, :func:`one_sidedness`, only points
    whose normals agree are matched, and only the body's vertices the scan's camera could see). On a
    single view bodies are compared by :func:`meshreg.api.view_score` (the seen part of the body), not
    ``fit_score``, which there rewards bringing the unseen side near the seen points.
-4. If the refined body still explains a full scan poorly (``REPAIR_SCORE``), it is repaired
+4. On every full scan the legs, and the arms, are tried swapped left for right (``SWAPS``: refined
+   this far, a body with crossed legs explains the scan almost as well as the truth: ``fit_score`` 8.9
+   against 5.4 mm on a held-out scan, under every threshold). If the refined body still explains a full
+   scan poorly (``REPAIR_SCORE``), it is repaired
    (:func:`repair_limbs`): first the facing flipped (``FLIP``: LVD's gross failures on wide poses
    put the body front-to-back; measured on 18 wide scans, 464.5 -> 25.2, 397.1 -> 10.9 and 323.4 ->
    67.8 mm), then the legs, or the arms, swapped left for right (crossed limbs), then a lower leg or forearm put
    back at rest (a knee or elbow bent the wrong way), then the neck and head turned the other way
    (``HEAD_MIRROR``) or put back at rest (``HEAD_STAGE``), again while a pass keeps a move; a move
    that explains the scan better replaces the body. From ``HEAD_REPAIR_SCORE`` up to
-   ``REPAIR_SCORE`` the head stage runs alone (measured on 18 wide scans: 31.6 -> 7.3, 24.3 -> 9.4,
+   ``REPAIR_SCORE`` the head stage runs after the swaps, alone (measured on 18 wide scans: 31.6 -> 7.3, 24.3 -> 9.4,
    25.2 -> 15.1 mm, where the fitted head was turned 37-39 degrees the wrong way; on everyday full
    scans 5.0 -> 3.0 and 6.4 -> 4.2 mm; 3-5 s more). Not on single views, where ``fit_score`` cannot see
    the unseen side (measured: a leg swap chosen there went 24.5 -> 179.6 mm); there the one move is the neck and
@@ -57,6 +62,8 @@ HEAD_REPAIR_SCORE = 0.010  # metres: above this fit_score of the refined body (f
 REPAIR_PASSES = 3  # the repair's stages run again while a pass keeps a move, at most this many passes
 REPAIR_ROUNDS, REPAIR_VERTICES = 6, 3000  # the quick refinement that ranks a repair move (scan rounds, vertices the losses see)
 HOPELESS_ROUNDS, HOPELESS_RATIO = 1, 2.0  # a move scoring above this times the body's score after this many quick rounds is dropped
+FULL_SCAN_REFINEMENT = dict(scan_rounds=24, scan_plane_both=True, scan_sigma_start=0.1, scan_reach_start=0.15)
+QUICK_REFINEMENT = dict(scan_plane_both=False, scan_sigma_start=0.0, scan_reach_start=0.0)  # the repair's ranking: as before
 VIEWS = ((0.0,), (180.0,), (180.0, 90.0, 270.0))  # degrees about the vertical, tried in turn while the fit is poor
 
 
@@ -171,7 +178,7 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
     from meshreg.api import fit_score
 
     judge = judge or (lambda v: fit_score(v, target.points))
-    quick = dataclasses.replace(opts, scan_rounds=REPAIR_ROUNDS, vertex_subset=REPAIR_VERTICES)
+    quick = dataclasses.replace(opts, scan_rounds=REPAIR_ROUNDS, vertex_subset=REPAIR_VERTICES, **QUICK_REFINEMENT)
     hopeless = lambda r, moved: r + 1 == HOPELESS_ROUNDS and judge(moved.vertices(canonical=True)) > HOPELESS_RATIO * score
     kept, idle = [], {}  # idle: stage -> len(kept) when it last ran and kept nothing
     for k in range(passes):
@@ -239,7 +246,7 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
         judge = lambda v: fit_score(v, target.points)
     rough = {}  # fit_score of each view's fit and of the refined body ("body"), for the thresholds
     # on a single-view scan the refinement matches only points whose normals agree (no front-to-back matches)
-    fo = anny_fit.FitOptions(iters=FIT_ITERS, scan_normal_match=partial)
+    fo = anny_fit.FitOptions(iters=FIT_ITERS, scan_normal_match=partial, **({} if partial else FULL_SCAN_REFINEMENT))
     fits, predictions = {}, {}  # by view (degrees): [score, params, vertices, confidence, refined], LVD's output
 
     def try_views(views):
@@ -278,18 +285,25 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
         try_views(VIEWS[2])
         body_score, params, body_v = refine_best()
     repairs = None
-    # full scans: crossed or bent-back limbs? single views (whose score cannot judge limbs): the
-    # fitted head often turns with LVD's errors on a view from behind, so it is retried at rest
-    if partial or body_score > HEAD_REPAIR_SCORE:
-        t = time.perf_counter()
-        limbs = not partial and body_score > REPAIR_SCORE
-        if progress and limbs:
-            print(f"hybrid: the fitted body explains the scan poorly (fit score {body_score * 1000:.1f} mm): "
-                  "repairing its limbs (up to ~1 min) ...", file=sys.stderr, flush=True)
-        moves = {} if limbs else {"stages": ((HEAD_RESET,),) if partial else (HEAD_STAGE,), "passes": 1}
-        params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, judge=judge, **moves)
-        body_v = params.vertices(canonical=True)
-        timings["limb_repair" if limbs else "head_repair"] = time.perf_counter() - t
+    # full scans: crossed or bent-back limbs? (the swaps are tried on every full scan: refined this
+    # far, crossed legs explain the scan almost as well as the truth.) Single views (whose score
+    # cannot judge limbs): the fitted head often turns with LVD's errors on a view from behind, so it is
+    # retried at rest
+    t = time.perf_counter()
+    limbs = not partial and body_score > REPAIR_SCORE
+    head = partial or body_score > HEAD_REPAIR_SCORE
+    if progress and limbs:
+        print(f"hybrid: the fitted body explains the scan poorly (fit score {body_score * 1000:.1f} mm): "
+              "repairing its limbs (up to ~1 min) ...", file=sys.stderr, flush=True)
+    if limbs:
+        moves = {}
+    elif partial:
+        moves = {"stages": ((HEAD_RESET,),), "passes": 1}
+    else:
+        moves = {"stages": (SWAPS, HEAD_STAGE) if head else (SWAPS,), "passes": 1}
+    params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, judge=judge, **moves)
+    body_v = params.vertices(canonical=True)
+    timings["limb_repair" if limbs else "head_repair" if head else "swap_check"] = time.perf_counter() - t
     t = time.perf_counter()
     start = tmpl.with_vertices(body_v)
     short = dataclasses.replace(opts, stiffness=tuple(opts.stiffness[SKIP_LEVELS:]) or opts.stiffness)
