@@ -62,6 +62,8 @@ HEAD_REPAIR_SCORE = 0.010  # metres: above this fit_score of the refined body (f
 REPAIR_PASSES = 3  # the repair's stages run again while a pass keeps a move, at most this many passes
 REPAIR_ROUNDS, REPAIR_VERTICES = 6, 3000  # the quick refinement that ranks a repair move (scan rounds, vertices the losses see)
 HOPELESS_ROUNDS, HOPELESS_RATIO = 1, 2.0  # a move scoring above this times the body's score after this many quick rounds is dropped
+# full scans' refinement (the first and the repair's full ones): 24 rounds, point to plane both ways, the robust scale and
+# reach annealed from 10 / 15 cm (measured on 24 full scans: median 6.46 -> 5.79 mm, BENCHMARKS "Session 17")
 FULL_SCAN_REFINEMENT = dict(scan_rounds=24, scan_plane_both=True, scan_sigma_start=0.1, scan_reach_start=0.15)
 QUICK_REFINEMENT = dict(scan_plane_both=False, scan_sigma_start=0.0, scan_reach_start=0.0)  # the repair's ranking: as before
 VIEWS = ((0.0,), (180.0,), (180.0, 90.0, 270.0))  # degrees about the vertical, tried in turn while the fit is poor
@@ -284,7 +286,6 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     if rough["body"] > FALLBACK_SCORE:  # LVD's start looks wrong: ask it from two more directions
         try_views(VIEWS[2])
         body_score, params, body_v = refine_best()
-    repairs = None
     # full scans: crossed or bent-back limbs? (the swaps are tried on every full scan: refined this
     # far, crossed legs explain the scan almost as well as the truth.) Single views (whose score
     # cannot judge limbs): the fitted head often turns with LVD's errors on a view from behind, so it is
