@@ -174,6 +174,12 @@ class _Problem:
         return last[0]
 
 
+def _plane_r2(diff, normals):
+    """Squared point-to-plane distance of offsets (P, 3) along unit normals (P, 3), plus a tenth of
+    the squared point-to-point one (so a pair cannot slide without limit)."""
+    return (diff * normals).sum(-1).square() + 0.1 * diff.square().sum(-1)
+
+
 def _robust(r2, sigma):
     """Cauchy: sigma^2 log(1 + r^2 / sigma^2), ~r^2 for small residuals."""
     return sigma**2 * torch.log1p(r2 / sigma**2)
@@ -490,12 +496,12 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
         def loss(body):
             if len(nv) and body_n is not None:  # point to plane along the body's normals
                 diff = body[nv] - p_t[seen]
-                e = _robust((diff * body_n[nv]).sum(-1).square() + 0.1 * diff.square().sum(-1), sig).mean()
+                e = _robust(_plane_r2(diff, body_n[nv]), sig).mean()
             else:
                 e = _robust((body[nv] - p_t[seen]).square().sum(-1), sig).mean() if len(nv) else body.sum() * 0.0
             if len(ok_t):
                 diff = body[ok_t] - p_t[npt]
-                r2 = diff.square().sum(-1) if n_t is None else (diff * n_t[npt]).sum(-1).square() + 0.1 * diff.square().sum(-1)
+                r2 = diff.square().sum(-1) if n_t is None else _plane_r2(diff, n_t[npt])
                 e = e + _robust(r2, sig).mean()
             if corr is not None and cw > 0:
                 e = e + cw * (corr[1] * _robust((body - corr[0]).square().sum(-1), sig)).sum() / corr[1].sum().clamp_min(1e-9)
