@@ -286,9 +286,65 @@ def test_full_scan_refinement_slides_further_per_round():
     after = anny_fit.refine_to_scan(AnnyParams.neutral(), scan.points, None, None, new, Deadline(), scan.normals)
     start = err(AnnyParams.neutral())
     assert err(after) < 0.8 * err(before) < 0.8 * start, (err(after), err(before), start)
-    off = dataclasses.replace(new, scan_plane_both=False, scan_sigma_start=0.0, scan_reach_start=0.0)
+    off = dataclasses.replace(new, scan_plane_both=False, scan_sigma_start=0.0, scan_reach_start=0.0, scan_precondition=False)
     again = anny_fit.refine_to_scan(AnnyParams.neutral(), scan.points, None, None, off, Deadline(), scan.normals)
     np.testing.assert_array_equal(again.vertices(canonical=True), before.vertices(canonical=True))
+
+
+def test_preconditioned_refinement_gets_nearer_in_the_same_rounds():
+    """L-BFGS on the variables scaled by ``_Problem.scales`` (each moving the body about alike) brings a
+    body of the right shape started at rest nearer a posed truth in the same rounds of the full scans'
+    refinement than on the raw variables (measured on 6 scans from LVD's explained body after 24 rounds:
+    median 10.3 -> 7.6 mm, better on all 6), and the scales are finite and positive, 1 for the
+    translation. (With the phenotype far off as well, 240 mm at the start, it is slower: 12.4 -> 19.7 mm
+    after 12 rounds; the hybrid starts from LVD's explained phenotype.)"""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from meshreg import anny_fit, body, geometry
+    from meshreg.anny_params import AnnyParams
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+
+    p = AnnyParams.neutral()
+    labels = body.bone_labels()
+    p.pose[labels.index("upperarm01.L")] = [0.0, 0.0, 0.6]
+    p.pose[labels.index("lowerarm01.R")] = [0.0, 0.5, 0.3]
+    p.pose[labels.index("upperleg01.R")] = [-0.5, 0.0, 0.0]
+    truth = p.vertices(canonical=True)
+    rng = np.random.default_rng(1)
+    scan = SimpleNamespace(points=truth[::3] + rng.normal(size=truth[::3].shape) * 0.002,
+                           normals=geometry.vertex_normals(truth, body.faces())[::3])
+    err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1).mean()
+    on = anny_fit.FitOptions(**{**hybrid.FULL_SCAN_REFINEMENT, "scan_rounds": 12})
+    off = dataclasses.replace(on, scan_precondition=False)
+    fits = [anny_fit.refine_to_scan(AnnyParams.neutral(), scan.points, None, None, o, Deadline(), scan.normals) for o in (on, off)]
+    assert err(fits[0]) < 0.85 * err(fits[1]) < 0.1 * err(AnnyParams.neutral()), [err(f) for f in fits]  # 2.6, 3.5, 83.1 mm
+    scales = anny_fit._Problem(AnnyParams.neutral(), on).scales()
+    assert float(scales["trans"]) == 1.0
+    for k in ("pose", "rot", "u"):
+        assert torch.isfinite(scales[k]).all() and (scales[k] > 0).all(), k
+
+
+def test_preconditioning_keeps_the_minimum():
+    """A rigid motion of the body is recovered exactly with or without the scaled variables (the
+    scaling changes L-BFGS's path, not what it minimises), and the problem's variables stay leaves."""
+    from meshreg import anny_fit
+    from meshreg.anny_params import AnnyParams
+
+    p = AnnyParams.neutral()
+    p.pose[5] = [0.1, 0.0, 0.0]
+    moved = AnnyParams(p.phenotype, p.pose, np.array([0.0, 0.0, 0.3]), np.array([0.05, -0.02, 0.01]))
+    target = torch.as_tensor(moved.vertices(canonical=True))
+    out = []
+    for scaled in (False, True):
+        prob = anny_fit._Problem(p, anny_fit.FitOptions())
+        prob.run(lambda v: (v - target).square().sum(-1).mean(), ["rot", "trans"], None, 100,
+                 scales=prob.scales() if scaled else None)
+        assert prob.rot.is_leaf and prob.trans.is_leaf
+        out.append(np.concatenate([prob.rot.detach().numpy(), prob.trans.detach().numpy()]))
+    np.testing.assert_allclose(out[1], out[0], atol=1e-6)
+    np.testing.assert_allclose(out[0], [0.0, 0.0, 0.3, 0.05, -0.02, 0.01], atol=1e-6)
 
 
 def test_repair_flips_a_body_fitted_facing_backwards():

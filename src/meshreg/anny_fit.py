@@ -57,6 +57,7 @@ class FitOptions:
     scan_sigma_start: float = 0.0  # > sigma: the refinement's robust scale starts here (m), x scan_anneal a round, down to sigma
     scan_reach_start: float = 0.0  # > SCAN_REACH: its body -> scan matching radius starts here (m), x scan_anneal a round
     scan_anneal: float = 0.8
+    scan_precondition: bool = False  # scan refinement: L-BFGS on variables scaled by _Problem.scales (the hybrid: full scans)
 
     def as_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
@@ -137,13 +138,41 @@ class _Problem:
         return AnnyParams(self.phenotype().detach().numpy().copy(), pose, self.rot.detach().numpy().copy(),
                           self.trans.detach().numpy().copy(), self.full_offsets, self.frame, {**self.info, **(info or {})})
 
-    def run(self, loss_fn, variables, bones, iters, of=None):
+    def scales(self) -> dict:
+        """Per variable name, the step (a tensor broadcasting to the variable) that moves the body by
+        about a metre mean over its vertices: ``(D + PRECONDITION_FLOOR)^-1/2``, D the Gauss-Newton
+        diagonal of the mean squared distance over all vertices. D is 1 for the translation; for a
+        rotation, the mean squared lever arm times 2/3 (a random axis), the pose's weighted by the
+        skinning mass of the bone and every bone below it; for the phenotype, from its rest vertices'
+        Jacobian (the pose turns, and barely stretches, what it changes). ~20 ms."""
+        from meshreg.anny_params import rest_model
+
+        with torch.no_grad():
+            ph = self.phenotype()
+            step = torch.where(ph + 1e-4 <= 1.0, torch.full_like(ph, 1e-4), torch.full_like(ph, -1e-4))
+            rest = rest_model(torch.cat([ph[None], ph[None] + torch.diag(step)], 0))
+            jac = (rest["rest_vertices"][1:] - rest["rest_vertices"][:1]) / step[:, None, None]  # (6, V, 3)
+            d_u = jac.square().sum(-1).mean(1) * (0.5 * torch.cos(self.u)).square()
+            rest = {k: x[:1] for k, x in rest.items()}
+            v = forward(ph[None], self.pose[None], self.rot[None], self.trans[None], None, rest)[0].numpy()
+            heads = self.joints(rest).numpy()
+        vi, bi, w = _down_pairs()
+        d_pose = np.bincount(bi, w * w * np.square(v[vi] - heads[bi]).sum(1), minlength=len(heads)) / len(v) * (2.0 / 3.0)
+        d_rot = float(np.square(v - self.trans.detach().numpy()).sum(1).mean()) * (2.0 / 3.0)
+        inv = lambda d: torch.as_tensor(1.0 / np.sqrt(np.asarray(d, np.float64) + PRECONDITION_FLOOR))
+        return {"pose": inv(d_pose)[:, None], "rot": inv(d_rot), "trans": torch.ones((), dtype=torch.float64), "u": inv(d_u.numpy())}
+
+    def run(self, loss_fn, variables, bones, iters, of=None, scales=None):
         """L-BFGS on ``variables`` (names), the pose restricted to ``bones`` (indices), of ``loss_fn``
-        applied to ``of(rest)`` (default :meth:`body`); returns the last loss."""
+        applied to ``of(rest)`` (default :meth:`body`); returns the last loss. ``scales``: of
+        :meth:`scales`: L-BFGS then runs on the variables divided by them (preconditioned: its first
+        steps, with no curvature learnt yet, move every part of the body alike)."""
         mask = torch.zeros(self.pose.shape[0], 1, dtype=torch.float64)
         if bones is not None and len(bones):
             mask[bones] = 1.0
-        tensors = [getattr(self, v) for v in variables]
+        scale = {k: x for k, x in (scales or {}).items() if k in variables and k not in SCALE_SKIP}
+        leaves = {k: (getattr(self, k).detach() / scale[k]).requires_grad_() if k in scale else getattr(self, k) for k in variables}
+        tensors = [leaves[k] for k in variables]
         rest, linear = None, None
         if "u" not in variables:  # the phenotype is held: its rest model once
             from meshreg.anny_params import rest_model
@@ -163,15 +192,38 @@ class _Problem:
 
         def closure():
             opt.zero_grad()
+            for k in scale:  # the variables the losses read, from L-BFGS's scaled ones
+                setattr(self, k, leaves[k] * scale[k])
             loss = loss_fn((of or self.body)(rest if linear is None else linear(self.phenotype()[None]))) + self.prior()
             loss.backward()
-            if self.pose.grad is not None:
-                self.pose.grad.mul_(mask)
+            if "pose" in leaves and leaves["pose"].grad is not None:
+                leaves["pose"].grad.mul_(mask)
             last[0] = float(loss.detach())
             return loss
 
         opt.step(closure)
+        for k in scale:
+            setattr(self, k, (leaves[k] * scale[k]).detach().requires_grad_())
         return last[0]
+
+
+SCALE_SKIP = ()
+PRECONDITION_FLOOR = 0.03  # m^2, added to each Gauss-Newton diagonal of _Problem.scales (a step at most ~6x the translation's)
+
+
+@functools.lru_cache(maxsize=1)
+def _down_pairs() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each vertex's skinning weight on each bone and every bone below it, where above 1e-4:
+    (vertex indices (P,), bone indices (P,), weights (P,)), ~150k pairs."""
+    from meshreg import body
+
+    down = _bone_weights().copy()  # (V, J)
+    parents = list(body.anny_model().bone_parents)
+    for j in range(len(parents) - 1, 0, -1):  # parents come before their children: sum upward
+        if parents[j] >= 0:
+            down[:, parents[j]] += down[:, j]
+    vi, bi = np.nonzero(down > 1e-4)
+    return vi, bi, down[vi, bi]
 
 
 def _plane_r2(diff, normals):
@@ -434,7 +486,11 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     anneal the robust scale and the body -> scan matching radius (``SCAN_REACH``) from those values down,
     by ``scan_anneal`` a round, so a limb farther off is still pulled in the first rounds (measured on 6
     full scans from LVD, 12 rounds: body V2V 9.8 / 6.7 / 17.6 / 39.6 / 94.2 / 32.9 -> 8.7 / 5.4 / 16.4 /
-    23.8 / 40.1 / 21.5 mm; the body still moves after 36 rounds). ``stop``: (round index, AnnyParams) -> bool, asked after each round
+    23.8 / 40.1 / 21.5 mm; the body still moves after 36 rounds). With ``opts.scan_precondition`` L-BFGS runs on
+    the variables scaled by :meth:`_Problem.scales` (computed once): each round's L-BFGS starts with no
+    curvature learnt, and unscaled its first steps turn a finger as readily as the hips (measured on the
+    same 6 scans, 24 rounds: body V2V 7.2 / 3.6 / 10.0 / 10.6 / 26.2 / 12.9 -> 4.9 / 2.4 / 8.6 / 6.6 / 19.9 /
+    8.6 mm, ``fit_score`` lower on all 6; median 11.0 mm after 16 rounds scaled, 10.3 after 24 unscaled). ``stop``: (round index, AnnyParams) -> bool, asked after each round
     but the last; True ends the refinement there (``info["scan_refinement"]`` then has fewer rounds).
     """
     from meshreg import geometry
@@ -460,6 +516,7 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     history = []
     faces = body_faces()
     body_n = None  # (V, 3) the body's vertex normals this round (scan_plane_both)
+    scales = prob.scales() if opts.scan_precondition else None  # once: the lever arms barely change (measured as good as every round)
     for r in range(opts.scan_rounds):
         deadline.check("the Anny fit (scan refinement)")
         decay = opts.scan_anneal**r
@@ -508,7 +565,7 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
             return e
 
         variables = ["u", "rot", "trans", "pose"] if r % opts.scan_shape_every == 0 else ["rot", "trans", "pose"]
-        val = prob.run(loss, variables, everything, opts.scan_iters)
+        val = prob.run(loss, variables, everything, opts.scan_iters, scales=scales)
         history.append({"round": r, "loss": val, "matched_vertices": int(ok.sum())})
         if stop is not None and r + 1 < opts.scan_rounds and stop(r, prob.params()):
             break

@@ -229,6 +229,7 @@ def rest_model(phenotype, vertices: np.ndarray | None = None) -> dict:
     return {"rest_vertices": rest_v, "rest_bone_heads": poses[..., :3, 3], "rest_bone_poses": poses}
 
 
+JACOBIAN_BATCH = 2  # up to this many phenotypes with a gradient, _RestShape forms the vertices' Jacobian (B, 6, K * 3) with them
 PHENOTYPE_STEP = 1e-5  # the finite difference of _RestShape's Jacobian (exact: Anny is multilinear in each cell)
 
 
@@ -237,7 +238,10 @@ class _RestShape(torch.autograd.Function):
     coefficients @ blendshapes. Anny's coefficients are piecewise multilinear in the phenotype, so
     a finite difference in each coordinate is their exact derivative (to 1e-11 inside a cell): the
     forward pass evaluates the coefficients of the 7 phenotypes (B, 7 of them) together without
-    autograd's bookkeeping of Anny's ~200 small operations, and keeps their Jacobian (B, 6, C)."""
+    autograd's bookkeeping of Anny's ~200 small operations, and keeps their Jacobian (B, 6, C). With a
+    gradient wanted for at most ``JACOBIAN_BATCH`` phenotypes it also forms the rest vertices' Jacobian
+    (B, 6, K * 3) in the same product: the blendshapes (45 MB) are read once per evaluation, not twice
+    (the product is bound by memory, 1 ms each way on this CPU)."""
 
     @staticmethod
     def forward(ctx, phenotype, template, blendshapes):
@@ -251,17 +255,23 @@ class _RestShape(torch.autograd.Function):
         batch = torch.cat([phenotype[:, None], phenotype[:, None] + torch.diag_embed(step)], 1).reshape(-1, n_ph)
         _, ph, lc, fa = m.get_tensor_inputs(None, batch, None, None)
         c = m._get_phenotype_blendshape_coefficients(ph, lc, fa).reshape(b, n_ph + 1, -1)  # (B, 7, C)
-        c0 = c[:, 0].contiguous()
-        ctx.save_for_backward((c[:, 1:] - c[:, :1]) / step[..., None], blendshapes)
+        c0, dc = c[:, 0].contiguous(), (c[:, 1:] - c[:, :1]) / step[..., None]  # (B, C), (B, 6, C)
+        if ctx.needs_input_grad[0] and b <= JACOBIAN_BATCH:  # the vertices' phenotype Jacobian in the same pass
+            rows = torch.cat([c0[:, None], dc], 1).reshape(-1, c.shape[-1]) @ blendshapes  # (B * 7, K * 3)
+            rows = rows.reshape(b, n_ph + 1, -1)
+            ctx.save_for_backward(dc, rows[:, 1:], None)
+            return c0, (template.reshape(1, -1) + rows[:, 0]).reshape(b, -1, 3)
+        ctx.save_for_backward(dc, None, blendshapes)
         return c0, (template.reshape(1, -1) + c0 @ blendshapes).reshape(b, -1, 3)
 
     @staticmethod
     def backward(ctx, g_coeffs, g_vertices):
-        dc, blendshapes = ctx.saved_tensors
-        g = g_coeffs
+        dc, jac, blendshapes = ctx.saved_tensors
+        g_ph = torch.einsum("bkc,bc->bk", dc, g_coeffs)
         if g_vertices is not None:
-            g = g + g_vertices.reshape(g_vertices.shape[0], -1) @ blendshapes.T
-        return torch.einsum("bkc,bc->bk", dc, g), None, None
+            g_v = g_vertices.reshape(g_vertices.shape[0], -1)
+            g_ph = g_ph + (torch.einsum("bkx,bx->bk", jac, g_v) if jac is not None else torch.einsum("bkc,bc->bk", dc, g_v @ blendshapes.T))
+        return g_ph, None, None
 
 
 class _RestBones(torch.autograd.Function):

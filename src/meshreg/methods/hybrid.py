@@ -64,8 +64,8 @@ REPAIR_ROUNDS, REPAIR_VERTICES = 6, 3000  # the quick refinement that ranks a re
 HOPELESS_ROUNDS, HOPELESS_RATIO = 1, 2.0  # a move scoring above this times the body's score after this many quick rounds is dropped
 # full scans' refinement (the first and the repair's full ones): 24 rounds, point to plane both ways, the robust scale and
 # reach annealed from 10 / 15 cm (measured on 24 full scans: median 6.46 -> 5.79 mm, BENCHMARKS "Session 17")
-FULL_SCAN_REFINEMENT = dict(scan_rounds=24, scan_plane_both=True, scan_sigma_start=0.1, scan_reach_start=0.15)
-QUICK_REFINEMENT = dict(scan_plane_both=False, scan_sigma_start=0.0, scan_reach_start=0.0)  # the repair's ranking: as before
+FULL_SCAN_REFINEMENT = dict(scan_rounds=24, scan_plane_both=True, scan_sigma_start=0.1, scan_reach_start=0.15, scan_precondition=True)
+QUICK_REFINEMENT = dict(scan_plane_both=False, scan_sigma_start=0.0, scan_reach_start=0.0)  # the repair's ranking: matched as before (preconditioned too)
 VIEWS = ((0.0,), (180.0,), (180.0, 90.0, 270.0))  # degrees about the vertical, tried in turn while the fit is poor
 
 
