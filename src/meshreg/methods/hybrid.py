@@ -9,14 +9,16 @@
    confidence-weighted, robust): a body model cannot follow LVD's local errors.
 3. The better-explaining body (``fit_score`` on the scan) is refined on the scan's surface
    (ICP rounds on the parametric body; on a full scan ``FULL_SCAN_REFINEMENT``: 24 rounds, point to
-   plane both ways, the robust scale and reach annealed, which brings it much nearer the truth than
-   12 rounds matched point to point one way did; on a single-view scan, :func:`one_sidedness`, only points
+   plane both ways, the robust scale and reach annealed, L-BFGS on variables scaled so that each moves
+   the body about alike (``scan_precondition``), which brings it much nearer the truth than 12
+   rounds matched point to point one way did; on a single-view scan, :func:`one_sidedness`, only points
    whose normals agree are matched, and only the body's vertices the scan's camera could see). On a
    single view bodies are compared by :func:`meshreg.api.view_score` (the seen part of the body), not
    ``fit_score``, which there rewards bringing the unseen side near the seen points.
 4. On every full scan the legs, and the arms, are tried swapped left for right (``SWAPS``: refined
    this far, a body with crossed legs explains the scan almost as well as the truth: ``fit_score`` 8.9
-   against 5.4 mm on a held-out scan, under every threshold). If the refined body still explains a full
+   against 5.4 mm on a held-out scan, under every threshold); where a swap is kept, a lower leg or
+   forearm put back at rest is tried next (``RESETS``: uncrossed, a knee is often bent the wrong way). If the refined body still explains a full
    scan poorly (``REPAIR_SCORE``), it is repaired
    (:func:`repair_limbs`): first the facing flipped (``FLIP``: LVD's gross failures on wide poses
    put the body front-to-back; measured on 18 wide scans, 464.5 -> 25.2, 397.1 -> 10.9 and 323.4 ->
@@ -63,7 +65,8 @@ REPAIR_PASSES = 3  # the repair's stages run again while a pass keeps a move, at
 REPAIR_ROUNDS, REPAIR_VERTICES = 6, 3000  # the quick refinement that ranks a repair move (scan rounds, vertices the losses see)
 HOPELESS_ROUNDS, HOPELESS_RATIO = 1, 2.0  # a move scoring above this times the body's score after this many quick rounds is dropped
 # full scans' refinement (the first and the repair's full ones): 24 rounds, point to plane both ways, the robust scale and
-# reach annealed from 10 / 15 cm (measured on 24 full scans: median 6.46 -> 5.79 mm, BENCHMARKS "Session 17")
+# reach annealed from 10 / 15 cm (measured on 24 full scans: median 6.46 -> 5.79 mm, BENCHMARKS "Session 17"), preconditioned
+# (5.79 -> 5.14 mm, median 18.0 -> 12.1 s; with the quick ranking too, as here: "Session 18")
 FULL_SCAN_REFINEMENT = dict(scan_rounds=24, scan_plane_both=True, scan_sigma_start=0.1, scan_reach_start=0.15, scan_precondition=True)
 QUICK_REFINEMENT = dict(scan_plane_both=False, scan_sigma_start=0.0, scan_reach_start=0.0)  # the repair's ranking: matched as before (preconditioned too)
 VIEWS = ((0.0,), (180.0,), (180.0, 90.0, 270.0))  # degrees about the vertical, tried in turn while the fit is poor
@@ -303,6 +306,9 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     else:
         moves = {"stages": (SWAPS, HEAD_STAGE) if head else (SWAPS,), "passes": 1}
     params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, judge=judge, **moves)
+    if not limbs and not partial and any(m in SWAPS for m in repairs):  # limbs uncrossed: a knee or elbow bent the wrong way too?
+        params, body_score, more = repair_limbs(params, body_score, target, fo, deadline, judge=judge, stages=(RESETS,), passes=1)
+        repairs = repairs + more  # (measured: held-out wide 5020 20.9 -> 1.6 mm, BENCHMARKS "Session 18")
     body_v = params.vertices(canonical=True)
     timings["limb_repair" if limbs else "head_repair" if head else "swap_check"] = time.perf_counter() - t
     t = time.perf_counter()
