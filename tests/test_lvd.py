@@ -230,6 +230,38 @@ def test_repair_uncrosses_crossed_legs(monkeypatch):
     assert err(fixed) < 0.3 * err(crossed), (err(fixed), err(crossed), score, s_crossed)
 
 
+def test_kept_swap_is_followed_by_the_resets():
+    """A body fitted with its legs crossed and a knee bent that the truth has straight (as the held-out
+    5020) gets both repaired by the full scans' swap check under ``REPAIR_SCORE``: the legs swapped
+    (measured: legs 895 -> 54 mm), then the lower leg put back at rest (54 -> 13 mm)."""
+    from types import SimpleNamespace
+
+    from meshreg import anny_fit, body, geometry
+    from meshreg.anny_params import AnnyParams
+    from meshreg.api import fit_score
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+
+    p = AnnyParams.neutral()  # legs apart: one lifted forward, one out to the side
+    labels = body.bone_labels()
+    p.pose[labels.index("upperleg01.L")] = [-0.8, 0.0, 0.0]
+    p.pose[labels.index("upperleg01.R")] = [0.0, 0.5, 0.0]
+    truth = p.vertices(canonical=True)
+    legs = np.isin(body.vertex_parts(), [body.PART_NAMES.index("legs"), body.PART_NAMES.index("feet")])
+    crossed_target = truth.copy()
+    crossed_target[legs] = truth[body.mirror_vertices()[legs]]
+    opts = anny_fit.FitOptions(iters=(10, 20, 30), scan_rounds=6)
+    crossed = anny_fit.fit_correspondences(crossed_target, None, opts)
+    crossed.pose[labels.index("lowerleg01.R")] = [-1.2, 0.0, 0.0]  # and a knee bent (the left one once uncrossed)
+    scan = SimpleNamespace(points=truth[::3], normals=geometry.vertex_normals(truth, body.faces())[::3])
+    judge = lambda v: fit_score(v, scan.points)
+    s_crossed = judge(crossed.vertices(canonical=True))
+    fixed, score, kept = hybrid.check_swaps(crossed, s_crossed, scan, opts, Deadline(), judge, head=False)
+    err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1)[legs].mean()
+    assert kept == ["legs swapped", "lower leg.L at rest"], kept
+    assert err(fixed) < 0.025 and score < 0.2 * s_crossed, (err(fixed), err(crossed), score, s_crossed)
+
+
 def test_refinement_stopped_early_is_the_shorter_refinement():
     """``refine_to_scan``'s ``stop``, asked after each round, ends the refinement there: stopped after
     its second round it is exactly the 2-round refinement (the repair drops its hopeless moves so,

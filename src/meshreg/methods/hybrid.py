@@ -216,6 +216,18 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
     return params, score, kept
 
 
+def check_swaps(params, score: float, target, opts, deadline, judge, head: bool):
+    """The repair of a full scan's body under ``REPAIR_SCORE``: the swaps (``SWAPS``), then, with
+    ``head``, the head stage, one pass; where a swap is kept, the resets next (``RESETS``: uncrossed, a
+    knee is often bent the wrong way; measured on held-out wide 5020, its body at 14.99 mm just under
+    the threshold: 20.9 -> 1.6 mm V2V, BENCHMARKS "Session 18"). Returns (params, score, moves kept)."""
+    params, score, kept = repair_limbs(params, score, target, opts, deadline, (SWAPS, HEAD_STAGE) if head else (SWAPS,), 1, judge)
+    if any(m in SWAPS for m in kept):
+        params, score, more = repair_limbs(params, score, target, opts, deadline, (RESETS,), 1, judge)
+        kept = kept + more
+    return params, score, kept
+
+
 def start_score(model, points: np.ndarray, tmpl) -> float:
     """How well LVD's first view, explained by Anny (steps 1-2), fits points (N, 3): ``fit_score``
     (m). Used to test a scan's up axis (:func:`meshreg.api.register`, ``up="auto"``)."""
@@ -300,15 +312,11 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
         print(f"hybrid: the fitted body explains the scan poorly (fit score {body_score * 1000:.1f} mm): "
               "repairing its limbs (up to ~1 min) ...", file=sys.stderr, flush=True)
     if limbs:
-        moves = {}
+        params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, judge=judge)
     elif partial:
-        moves = {"stages": ((HEAD_RESET,),), "passes": 1}
+        params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, ((HEAD_RESET,),), 1, judge)
     else:
-        moves = {"stages": (SWAPS, HEAD_STAGE) if head else (SWAPS,), "passes": 1}
-    params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, judge=judge, **moves)
-    if not limbs and not partial and any(m in SWAPS for m in repairs):  # limbs uncrossed: a knee or elbow bent the wrong way too?
-        params, body_score, more = repair_limbs(params, body_score, target, fo, deadline, judge=judge, stages=(RESETS,), passes=1)
-        repairs = repairs + more  # (measured: held-out wide 5020 20.9 -> 1.6 mm, BENCHMARKS "Session 18")
+        params, body_score, repairs = check_swaps(params, body_score, target, fo, deadline, judge, head)
     body_v = params.vertices(canonical=True)
     timings["limb_repair" if limbs else "head_repair" if head else "swap_check"] = time.perf_counter() - t
     t = time.perf_counter()
