@@ -11,8 +11,9 @@
    (ICP rounds on the parametric body; on a full scan ``FULL_SCAN_REFINEMENT``: 24 rounds, point to
    plane both ways, the robust scale and reach annealed, L-BFGS on variables scaled so that each moves
    the body about alike (``scan_precondition``), which brings it much nearer the truth than 12
-   rounds matched point to point one way did; on a single-view scan, :func:`one_sidedness`, only points
-   whose normals agree are matched, and only the body's vertices the scan's camera could see). On a
+   rounds matched point to point one way did; on a single-view scan, :func:`one_sidedness`
+   (``SINGLE_VIEW_REFINEMENT``: 12 rounds, preconditioned), only points whose normals agree are
+   matched, and only the body's vertices the scan's camera could see). On a
    single view bodies are compared by :func:`meshreg.api.view_score` (the seen part of the body), not
    ``fit_score``, which there rewards bringing the unseen side near the seen points.
 4. On every full scan the legs, and the arms, are tried swapped left for right (``SWAPS``: refined
@@ -68,6 +69,9 @@ HOPELESS_ROUNDS, HOPELESS_RATIO = 1, 2.0  # a move scoring above this times the 
 # reach annealed from 10 / 15 cm (measured on 24 full scans: median 6.46 -> 5.79 mm, BENCHMARKS "Session 17"), preconditioned
 # (5.79 -> 5.14 mm, median 18.0 -> 12.1 s; with the quick ranking too, as here: "Session 18")
 FULL_SCAN_REFINEMENT = dict(scan_rounds=24, scan_plane_both=True, scan_sigma_start=0.1, scan_reach_start=0.15, scan_precondition=True)
+# single views' refinement: 12 rounds, preconditioned (measured on 24 single views: mean 25.3 -> 22.7 mm, median 20.1 -> 15.6,
+# 18 better / 5 worse, BENCHMARKS "Session 18")
+SINGLE_VIEW_REFINEMENT = dict(scan_precondition=True)
 QUICK_REFINEMENT = dict(scan_plane_both=False, scan_sigma_start=0.0, scan_reach_start=0.0)  # the repair's ranking: matched as before (preconditioned too)
 VIEWS = ((0.0,), (180.0,), (180.0, 90.0, 270.0))  # degrees about the vertical, tried in turn while the fit is poor
 
@@ -263,7 +267,7 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
         judge = lambda v: fit_score(v, target.points)
     rough = {}  # fit_score of each view's fit and of the refined body ("body"), for the thresholds
     # on a single-view scan the refinement matches only points whose normals agree (no front-to-back matches)
-    fo = anny_fit.FitOptions(iters=FIT_ITERS, scan_normal_match=partial, **({} if partial else FULL_SCAN_REFINEMENT))
+    fo = anny_fit.FitOptions(iters=FIT_ITERS, scan_normal_match=partial, **(SINGLE_VIEW_REFINEMENT if partial else FULL_SCAN_REFINEMENT))
     fits, predictions = {}, {}  # by view (degrees): [score, params, vertices, confidence, refined], LVD's output
 
     def try_views(views):
