@@ -195,20 +195,16 @@ def test_mirror_vertices_is_the_left_right_symmetry():
     assert (m[m] == np.arange(len(m))).mean() > 0.99
 
 
-def test_repair_uncrosses_crossed_legs(monkeypatch):
-    """A body fitted with its legs crossed (each leg on the other's place, as LVD does on some wide
-    poses) is uncrossed by the repair's swap stage: the swapped body explains the scan better and
-    is nearer the truth. A stage that already ran on the same body and kept nothing is not run
-    again (its moves are deterministic): the second pass tries the leg swap only."""
+def _crossed_legs(opts):
+    """A body with its legs apart (one lifted forward, one out to the side) and Anny fitted to it with
+    its legs crossed (each leg on the other's place, as LVD does on some wide poses): (truth vertices
+    (V, 3), legs and feet mask (V,), the crossed fit, the scan: every third truth vertex with normals)."""
     from types import SimpleNamespace
 
     from meshreg import anny_fit, body, geometry
     from meshreg.anny_params import AnnyParams
-    from meshreg.api import fit_score
-    from meshreg.errors import Deadline
-    from meshreg.methods import hybrid
 
-    p = AnnyParams.neutral()  # legs apart: one lifted forward, one out to the side
+    p = AnnyParams.neutral()
     labels = body.bone_labels()
     p.pose[labels.index("upperleg01.L")] = [-0.8, 0.0, 0.0]
     p.pose[labels.index("upperleg01.R")] = [0.0, 0.5, 0.0]
@@ -216,9 +212,22 @@ def test_repair_uncrosses_crossed_legs(monkeypatch):
     legs = np.isin(body.vertex_parts(), [body.PART_NAMES.index("legs"), body.PART_NAMES.index("feet")])
     crossed_target = truth.copy()
     crossed_target[legs] = truth[body.mirror_vertices()[legs]]
-    opts = anny_fit.FitOptions(iters=(10, 20, 30))
     crossed = anny_fit.fit_correspondences(crossed_target, None, opts)
     scan = SimpleNamespace(points=truth[::3], normals=geometry.vertex_normals(truth, body.faces())[::3])
+    return truth, legs, crossed, scan
+
+
+def test_repair_uncrosses_crossed_legs(monkeypatch):
+    """A body fitted with its legs crossed is uncrossed by the repair's swap stage: the swapped body
+    explains the scan better and is nearer the truth. A stage that already ran on the same body and
+    kept nothing is not run again (its moves are deterministic): the second pass tries the leg swap only."""
+    from meshreg import anny_fit
+    from meshreg.api import fit_score
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+
+    opts = anny_fit.FitOptions(iters=(10, 20, 30))
+    truth, legs, crossed, scan = _crossed_legs(opts)
     s_crossed = fit_score(crossed.vertices(canonical=True), scan.points)
     tried, move = [], hybrid.limb_move
     monkeypatch.setattr(hybrid, "limb_move", lambda params, name, *a: tried.append(name) or move(params, name, *a))
@@ -234,26 +243,14 @@ def test_kept_swap_is_followed_by_the_resets():
     """A body fitted with its legs crossed and a knee bent that the truth has straight (as the held-out
     5020) gets both repaired by the full scans' swap check under ``REPAIR_SCORE``: the legs swapped
     (measured: legs 895 -> 54 mm), then the lower leg put back at rest (54 -> 13 mm)."""
-    from types import SimpleNamespace
-
-    from meshreg import anny_fit, body, geometry
-    from meshreg.anny_params import AnnyParams
+    from meshreg import anny_fit, body
     from meshreg.api import fit_score
     from meshreg.errors import Deadline
     from meshreg.methods import hybrid
 
-    p = AnnyParams.neutral()  # legs apart: one lifted forward, one out to the side
-    labels = body.bone_labels()
-    p.pose[labels.index("upperleg01.L")] = [-0.8, 0.0, 0.0]
-    p.pose[labels.index("upperleg01.R")] = [0.0, 0.5, 0.0]
-    truth = p.vertices(canonical=True)
-    legs = np.isin(body.vertex_parts(), [body.PART_NAMES.index("legs"), body.PART_NAMES.index("feet")])
-    crossed_target = truth.copy()
-    crossed_target[legs] = truth[body.mirror_vertices()[legs]]
     opts = anny_fit.FitOptions(iters=(10, 20, 30), scan_rounds=6)
-    crossed = anny_fit.fit_correspondences(crossed_target, None, opts)
-    crossed.pose[labels.index("lowerleg01.R")] = [-1.2, 0.0, 0.0]  # and a knee bent (the left one once uncrossed)
-    scan = SimpleNamespace(points=truth[::3], normals=geometry.vertex_normals(truth, body.faces())[::3])
+    truth, legs, crossed, scan = _crossed_legs(opts)
+    crossed.pose[body.bone_labels().index("lowerleg01.R")] = [-1.2, 0.0, 0.0]  # and a knee bent (the left one once uncrossed)
     judge = lambda v: fit_score(v, scan.points)
     s_crossed = judge(crossed.vertices(canonical=True))
     fixed, score, kept = hybrid.check_swaps(crossed, s_crossed, scan, opts, Deadline(), judge, head=False)
