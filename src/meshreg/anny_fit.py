@@ -57,7 +57,7 @@ class FitOptions:
     scan_sigma_start: float = 0.0  # > sigma: the refinement's robust scale starts here (m), x scan_anneal a round, down to sigma
     scan_reach_start: float = 0.0  # > SCAN_REACH: its body -> scan matching radius starts here (m), x scan_anneal a round
     scan_anneal: float = 0.8
-    scan_precondition: bool = False  # scan refinement: L-BFGS on variables scaled by _Problem.scales (the hybrid: full scans)
+    scan_precondition: bool = False  # scan refinement: L-BFGS on variables scaled by _Problem.scales (the hybrid: on)
 
     def as_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
@@ -145,15 +145,13 @@ class _Problem:
         rotation, the mean squared lever arm times 2/3 (a random axis), the pose's weighted by the
         skinning mass of the bone and every bone below it; for the phenotype, from its rest vertices'
         Jacobian (the pose turns, and barely stretches, what it changes). ~20 ms."""
-        from meshreg.anny_params import rest_model
+        from meshreg.anny_params import rest_jacobian
 
         with torch.no_grad():
             ph = self.phenotype()
-            step = torch.where(ph + 1e-4 <= 1.0, torch.full_like(ph, 1e-4), torch.full_like(ph, -1e-4))
-            rest = rest_model(torch.cat([ph[None], ph[None] + torch.diag(step)], 0))
-            jac = (rest["rest_vertices"][1:] - rest["rest_vertices"][:1]) / step[:, None, None]  # (6, V, 3)
+            rest_v, rest_p, jac, _ = rest_jacobian(ph[None])  # jac: (6, V, 3)
             d_u = jac.square().sum(-1).mean(1) * (0.5 * torch.cos(self.u)).square()
-            rest = {k: x[:1] for k, x in rest.items()}
+            rest = {"rest_vertices": rest_v, "rest_bone_poses": rest_p}
             v = forward(ph[None], self.pose[None], self.rot[None], self.trans[None], None, rest)[0].numpy()
             heads = self.joints(rest).numpy()
         vi, bi, w = _down_pairs()
@@ -170,7 +168,7 @@ class _Problem:
         mask = torch.zeros(self.pose.shape[0], 1, dtype=torch.float64)
         if bones is not None and len(bones):
             mask[bones] = 1.0
-        scale = {k: x for k, x in (scales or {}).items() if k in variables and k not in SCALE_SKIP}
+        scale = {k: x for k, x in (scales or {}).items() if k in variables}
         leaves = {k: (getattr(self, k).detach() / scale[k]).requires_grad_() if k in scale else getattr(self, k) for k in variables}
         tensors = [leaves[k] for k in variables]
         rest, linear = None, None
@@ -207,7 +205,6 @@ class _Problem:
         return last[0]
 
 
-SCALE_SKIP = ()
 PRECONDITION_FLOOR = 0.03  # m^2, added to each Gauss-Newton diagonal of _Problem.scales (a step at most ~6x the translation's)
 
 
@@ -490,8 +487,9 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     the variables scaled by :meth:`_Problem.scales` (computed once): each round's L-BFGS starts with no
     curvature learnt, and unscaled its first steps turn a finger as readily as the hips (measured on the
     same 6 scans, 24 rounds: body V2V 7.2 / 3.6 / 10.0 / 10.6 / 26.2 / 12.9 -> 4.9 / 2.4 / 8.6 / 6.6 / 19.9 /
-    8.6 mm, ``fit_score`` lower on all 6; median 11.0 mm after 16 rounds scaled, 10.3 after 24 unscaled). ``stop``: (round index, AnnyParams) -> bool, asked after each round
-    but the last; True ends the refinement there (``info["scan_refinement"]`` then has fewer rounds).
+    8.6 mm, ``fit_score`` lower on all 6; median 11.0 mm after 16 rounds scaled, 10.3 after 24 unscaled).
+    ``stop``: (round index, AnnyParams) -> bool, asked after each round but the last; True ends the
+    refinement there (``info["scan_refinement"]`` then has fewer rounds).
     """
     from meshreg import geometry
     from meshreg.body import faces as body_faces

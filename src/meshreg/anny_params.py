@@ -330,6 +330,17 @@ def _bone_blendshapes() -> dict:
             "orient_shapes": m.bone_orientation_blendshapes.numpy().reshape(n_c, -1), "root_identity": bool(m.root_identity_orientation)}
 
 
+def rest_jacobian(phenotype0: torch.Tensor, h: float = 1e-4) -> tuple:
+    """Anny's rest model at one phenotype (1, 6) and its phenotype Jacobian, by forward differences
+    (backward at the top of the range) from one batched call, without gradient: (rest vertices (1, V, 3),
+    rest bone poses (1, J, 4, 4), their Jacobians (6, V, 3) and (6, J, 4, 4))."""
+    step = torch.where(phenotype0 + h <= 1.0, torch.full_like(phenotype0, h), torch.full_like(phenotype0, -h))[0]
+    with torch.no_grad():
+        out = rest_model(torch.cat([phenotype0, phenotype0 + torch.diag(step)], 0))
+    v, p = out["rest_vertices"], out["rest_bone_poses"]
+    return v[:1], p[:1], (v[1:] - v[:1]) / step[:, None, None], (p[1:] - p[:1]) / step[:, None, None, None]
+
+
 def linear_rest_model(phenotype0: torch.Tensor, h: float = 1e-4):
     """Anny's rest model linearised at one phenotype (1, 6): a function phenotype (1, 6) -> the rest
     dict (rest_vertices, rest_bone_poses) of :func:`rest_model`, differentiable, ~3x cheaper to
@@ -337,16 +348,12 @@ def linear_rest_model(phenotype0: torch.Tensor, h: float = 1e-4):
     off by 0.05 mm (vertices) for a phenotype step of 0.01 and ~1 mm for 0.05, so an optimiser
     re-linearises as the phenotype moves (:class:`meshreg.anny_fit.FitOptions.linear_rest`)."""
     ph0 = phenotype0.detach().to(torch.float64).reshape(1, -1)
-    step = torch.where(ph0 + h <= 1.0, torch.full_like(ph0, h), torch.full_like(ph0, -h))[0]
-    with torch.no_grad():
-        out = rest_model(torch.cat([ph0, ph0 + torch.diag(step)], 0))
-    v, p = out["rest_vertices"], out["rest_bone_poses"]
-    jv, jp = (v[1:] - v[:1]) / step[:, None, None], (p[1:] - p[:1]) / step[:, None, None, None]
+    v, p, jv, jp = rest_jacobian(ph0, h)
 
     def rest(phenotype: torch.Tensor) -> dict:
         d = phenotype.reshape(1, -1).to(torch.float64) - ph0
-        return {"rest_vertices": v[:1] + torch.einsum("bk,kvc->bvc", d, jv),
-                "rest_bone_poses": p[:1] + torch.einsum("bk,kjxy->bjxy", d, jp)}
+        return {"rest_vertices": v + torch.einsum("bk,kvc->bvc", d, jv),
+                "rest_bone_poses": p + torch.einsum("bk,kjxy->bjxy", d, jp)}
 
     return rest
 
