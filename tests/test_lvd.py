@@ -239,6 +239,31 @@ def test_repair_uncrosses_crossed_legs(monkeypatch):
     assert err(fixed) < 0.3 * err(crossed), (err(fixed), err(crossed), score, s_crossed)
 
 
+def test_repair_keeps_a_move_only_for_its_minimum_gain(monkeypatch):
+    """The repair keeps a move only where it explains the scan better by ``min_gain`` (relative), and
+    refines fully only a move whose quick score is below ``slack`` times the body's: the leg swap on
+    crossed legs gains some fraction g; asked for g + 0.02 nothing is kept and the body comes back as
+    it was; with ``slack`` 0 no move is refined fully."""
+    from meshreg import anny_fit
+    from meshreg.api import fit_score
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+
+    opts = anny_fit.FitOptions(iters=(10, 20, 30), scan_rounds=6)
+    truth, legs, crossed, scan = _crossed_legs(opts)
+    s_crossed = fit_score(crossed.vertices(canonical=True), scan.points)
+    stages = ((hybrid.SWAPS[0],),)
+    _, score, kept = hybrid.repair_limbs(crossed, s_crossed, scan, opts, Deadline(), stages, 1)
+    gain = 1.0 - score / s_crossed
+    assert kept == ["legs swapped"] and gain > 0.1, (kept, gain)
+    same, s_same, kept = hybrid.repair_limbs(crossed, s_crossed, scan, opts, Deadline(), stages, 1, min_gain=gain + 0.02)
+    assert kept == [] and s_same == s_crossed and same is crossed, kept
+    rounds, refine = [], anny_fit.refine_to_scan
+    monkeypatch.setattr(anny_fit, "refine_to_scan", lambda p, *a, **k: rounds.append(a[3].scan_rounds) or refine(p, *a, **k))
+    _, _, kept = hybrid.repair_limbs(crossed, s_crossed, scan, opts, Deadline(), stages, 1, slack=0.0)
+    assert kept == [] and rounds == [hybrid.REPAIR_ROUNDS], (kept, rounds)
+
+
 def test_kept_swap_is_followed_by_the_resets():
     """A body fitted with its legs crossed and a knee bent that the truth has straight (as the held-out
     5020) gets both repaired by the full scans' swap check under ``REPAIR_SCORE``: the legs swapped

@@ -26,7 +26,8 @@
    67.8 mm), then the legs, or the arms, swapped left for right (crossed limbs), then a lower leg or forearm put
    back at rest (a knee or elbow bent the wrong way), then the neck and head turned the other way
    (``HEAD_MIRROR``) or put back at rest (``HEAD_STAGE``), again while a pass keeps a move; a move
-   that explains the scan better replaces the body. From ``HEAD_REPAIR_SCORE`` up to
+   that explains the scan better (by ``REPAIR_MIN_GAIN``) replaces the body, and in the first pass a
+   move quick-ranked within ``REPAIR_SLACK`` of the body is refined fully to see. From ``HEAD_REPAIR_SCORE`` up to
    ``REPAIR_SCORE`` the head stage runs after the swaps, alone (measured on 18 wide scans: 31.6 -> 7.3, 24.3 -> 9.4,
    25.2 -> 15.1 mm, where the fitted head was turned 37-39 degrees the wrong way; on everyday full
    scans 5.0 -> 3.0 and 6.4 -> 4.2 mm; 3-5 s more). Not on single views, where ``fit_score`` cannot see
@@ -63,6 +64,12 @@ SINGLE_VIEW_SCORE_SLACK = 1.1  # ... and its fit_score is at most 10% above the 
 REPAIR_SCORE = 0.015  # metres: above this fit_score of the refined body (full scans), its limbs are repaired
 HEAD_REPAIR_SCORE = 0.010  # metres: above this fit_score of the refined body (full scans), its head is repaired
 REPAIR_PASSES = 3  # the repair's stages run again while a pass keeps a move, at most this many passes
+# the full scans' limb repair (above REPAIR_SCORE): in its first pass a stage's best move is refined fully when its quick
+# score is below REPAIR_SLACK times the body's (quick-refined, a reset forearm scores worse than the body refined 24 rounds
+# more, and better once refined as far: held-out 5021 51.6 -> 9.4 mm), and in every pass kept only when it then explains
+# the scan at least REPAIR_MIN_GAIN (relatively) better (any move refined 24 more rounds gains a little: without it, passes
+# of 0.0-0.4% gains; BENCHMARKS "Session 19")
+REPAIR_SLACK, REPAIR_MIN_GAIN = 1.1, 0.005
 REPAIR_ROUNDS, REPAIR_VERTICES = 6, 3000  # the quick refinement that ranks a repair move (scan rounds, vertices the losses see)
 HOPELESS_ROUNDS, HOPELESS_RATIO = 1, 2.0  # a move scoring above this times the body's score after this many quick rounds is dropped
 # full scans' refinement (the first and the repair's full ones): 24 rounds, point to plane both ways, the robust scale and
@@ -168,7 +175,8 @@ def limb_move(params, name: str, opts, deadline):
     return out
 
 
-def repair_limbs(params, score: float, target, opts, deadline, stages=None, passes: int = REPAIR_PASSES, judge=None):
+def repair_limbs(params, score: float, target, opts, deadline, stages=None, passes: int = REPAIR_PASSES, judge=None,
+                 slack: float = 1.0, min_gain: float = 0.0):
     """Repair of a refined body that explains the scan poorly: in each stage every move
     (:func:`limb_move`) is refined on the scan quickly (``REPAIR_ROUNDS`` rounds on ``REPAIR_VERTICES``
     vertices) and the best-explaining one, if better than the body, is refined fully and kept if it
@@ -181,8 +189,10 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
     forearm reset twice measured 42.6 -> 13.5 mm where once gave 42.6; ``FLIP`` runs in the first
     pass only; its own stage, since on a dev scan a leg swap that ranked better led to 323 mm where
     the flip led to 67.8). ``stages``: tuples of move names, default ``STAGES``; ``passes``: at most
-    this many; ``judge``: vertices (V, 3) -> score, default ``fit_score`` on the target. Returns
-    (params, its score, names of the moves kept)."""
+    this many; ``judge``: vertices (V, 3) -> score, default ``fit_score`` on the target; ``slack``: in the
+    first pass the best move is refined fully when its quick score is below ``slack`` times the body's
+    (in later passes when below it); ``min_gain``: it is kept when its full score is below
+    ``1 - min_gain`` times the body's. Returns (params, its score, names of the moves kept)."""
     from meshreg import anny_fit
     from meshreg.api import fit_score
 
@@ -207,10 +217,10 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
                 s = judge(moved.vertices(canonical=True))
                 if best is None or s < best[0]:
                     best = (s, moved, name)
-            if best is not None and best[0] < score:  # better even refined quickly: refine it fully
+            if best is not None and best[0] < (slack if k == 0 else 1.0) * score:  # (nearly) better refined quickly: refine it fully
                 full = anny_fit.refine_to_scan(best[1], target.points, None, None, opts, deadline, target.normals)
                 s = judge(full.vertices(canonical=True))
-                if s < score:
+                if s < (1.0 - min_gain) * score:
                     params, score = full, s
                     kept.append(best[2])
                     continue
@@ -316,7 +326,8 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
         print(f"hybrid: the fitted body explains the scan poorly (fit score {body_score * 1000:.1f} mm): "
               "repairing its limbs (up to ~1 min) ...", file=sys.stderr, flush=True)
     if limbs:
-        params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, judge=judge)
+        params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, judge=judge, slack=REPAIR_SLACK,
+                                                   min_gain=REPAIR_MIN_GAIN)
     elif partial:
         params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, ((HEAD_RESET,),), 1, judge)
     else:
