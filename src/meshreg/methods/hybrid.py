@@ -179,8 +179,8 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
                  slack: float = 1.0, min_gain: float = 0.0):
     """Repair of a refined body that explains the scan poorly: in each stage every move
     (:func:`limb_move`) is refined on the scan quickly (``REPAIR_ROUNDS`` rounds on ``REPAIR_VERTICES``
-    vertices) and the best-explaining one, if better than the body, is refined fully and kept if it
-    is still better. A move scoring above ``HOPELESS_RATIO`` times the body's score after
+    vertices) and the best-explaining one, if better than the body (``slack``), is refined fully and
+    kept if it is still better (``min_gain``). A move scoring above ``HOPELESS_RATIO`` times the body's score after
     ``HOPELESS_ROUNDS`` quick round is dropped there (measured on the 47 full scans of ``case_set.py
     --set full|booth|sparse``: after one round the stage winners scored at most 1.52 times it, and
     149 of 602 losers above 2; 18% of the quick rounds saved, every choice the same). A stage that
