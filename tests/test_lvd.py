@@ -151,6 +151,11 @@ def test_register_default_is_hybrid_end_to_end():
     assert reg.method == "hybrid" and reg.vertices.shape == (13718, 3)
     pa = reg.info["prealign"]
     assert pa["hybrid_choice"] in pa["hybrid_scores"] and pa["hybrid_scores"][pa["hybrid_choice"]] == min(pa["hybrid_scores"].values())
+    # a full scan near rest: NICP alone runs as the rival only where the fit scores above MILD_FALLBACK_SCORE
+    from meshreg.methods import hybrid
+
+    assert pa["anny_max_joint_deg"] < hybrid.MILD_POSE_DEG and pa["scan_one_sidedness"] < hybrid.PARTIAL_SIDEDNESS, pa
+    assert ("nicp" in pa["hybrid_scores"]) == (pa["hybrid_scores"]["anny"] > hybrid.MILD_FALLBACK_SCORE), pa
     assert np.linalg.norm(reg.vertices - case.gt, axis=1).mean() < 0.012
     lvd = register(case.scan, method="lvd")
     assert lvd.method == "lvd" and np.isfinite(lvd.vertices).all()

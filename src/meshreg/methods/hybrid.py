@@ -38,7 +38,10 @@
 5. NICP, started from that posed body with its stiffest levels skipped, brings it onto the surface.
 6. If even the best body explains the scan badly (``FALLBACK_SCORE``), or the fitted pose is
    close to rest (``MILD_POSE_DEG``: there NICP alone from the rest template needs no twist of
-   the limbs found and is often more exact), NICP alone runs too and the better fit wins. On a
+   the limbs found and is often more exact) and, on a full scan, the fit explains it less well than
+   ``MILD_FALLBACK_SCORE`` (measured on the 14 near-rest full scans of the case sets: on the 10 under
+   it NICP alone won once, by 0.6% on fit_score, and was 0.6 mm farther from the truth; BENCHMARKS
+   "Session 20"), NICP alone runs too and the better fit wins. On a
    single-view scan ``fit_score`` cannot see NICP slide the unseen side, so there NICP alone wins
    only where it barely moved the template (``SINGLE_VIEW_MAX_MOVE``: the body stands near rest)
    and explains the scan about as well.
@@ -57,6 +60,7 @@ FALLBACK_SCORE = 0.035  # metres: above this fit_score of the refined body, NICP
 SKIP_LEVELS = 2  # NICP stiffness levels skipped when starting from the fitted body
 FIT_ITERS = (10, 20, 30)
 MILD_POSE_DEG = 30.0  # fitted limb rotations all below this: NICP alone also runs, the better fit wins
+MILD_FALLBACK_SCORE = 0.012  # metres: ... on a full scan only above this fit_score of the fit (a good fit's, at 3 mm noise: 6-12)
 GOOD_FIT = 0.03  # metres: a fit_score of LVD's explained body below this needs no turned view
 PARTIAL_SIDEDNESS = 0.3  # one_sidedness above this: a single-view scan
 SINGLE_VIEW_MAX_MOVE = 0.025  # metres: on a single view, NICP alone wins only if it moved the template less than this
@@ -354,7 +358,8 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     info["scan_one_sidedness"] = round(sided, 3)
     # NICP alone from the rest template: competitive near the rest pose (no limb twist to find)
     # and a last resort when the learned start looks wrong
-    if (rough["body"] if partial else body_score) > FALLBACK_SCORE or bent < MILD_POSE_DEG:
+    mild = bent < MILD_POSE_DEG and (partial or score > MILD_FALLBACK_SCORE)
+    if (rough["body"] if partial else body_score) > FALLBACK_SCORE or mild:
         alone = _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings, "fallback_")
         s_alone = judge(alone["result"][0])
         info["hybrid_scores"]["nicp"] = round(s_alone, 5)
