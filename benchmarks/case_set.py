@@ -1,7 +1,7 @@
 """The hybrid on a fixed set of synthetic cases, V2V and seconds per case: the set used to judge a change
 to the hybrid (it is chaotic: a change is judged on many cases, not one).
 
-    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|booth|sparse|scenes] [--json OUT]
+    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|booth|sparse|scenes|fresh] [--json OUT]
 
 Cases are :mod:`lvd_eval`'s (3 mm noise, any facing, 40k points): ``full``: the 9 held-out full scans
 (rest, everyday, wide; seeds 5000+) and the wide scans of the dev seeds 6000-6400 (15); ``single``: the
@@ -10,7 +10,9 @@ held-out full scans' bodies and poses seen by a booth scanner (``SynthOptions(ki
 around the body; no soles, no top of the head, no armpits or crotch); ``sparse``: session 15's 14 sparse
 scans (2k / 5k / 10k points on everyday poses, 5k on wide, 3k at rest; seeds 7100+); ``scenes``: everyday
 poses (seeds 7100-7102) with a floor and 3,000 stray points, in millimetres 2 m off the origin, without
-normals, and remeshed.
+normals, and remeshed; ``fresh``: 8 wide poses (seeds 8000-8007) and 4 between everyday and wide
+(wideness 0.6, seeds 8100-8103), 40k points, 3 mm noise, any facing, first run in session 20 (no rule
+was tuned on them before).
 """
 from __future__ import annotations
 
@@ -50,6 +52,10 @@ def case_list(which: str) -> list:
         grid = [(n, 0.35, s) for n in (2000, 5000, 10000) for s in (7100, 7101, 7102)]
         grid += [(5000, 1.0, s) for s in (7110, 7111, 7112)] + [(3000, 0.0, s) for s in (7120, 7121)]
         out += [(f"sparse_{n}_w{w:g}", dataclasses.replace(base, n_points=n, wideness=w), s) for n, w, s in grid]
+    elif which == "fresh":  # first run in session 20, after the rules above were set: 8 wide poses, 4 between
+        base = SynthOptions(kind="points", n_points=40_000, noise_mm=3.0, yaw_deg=None)
+        out += [(f"fresh_w{w:g}", dataclasses.replace(base, wideness=w), s) for w, s0, n in ((0.8, 8000, 8), (0.6, 8100, 4))
+                for s in range(s0, s0 + n)]
     elif which == "scenes":
         base = SynthOptions(kind="points", n_points=40_000, wideness=0.35, noise_mm=3.0, yaw_deg=None)
         scenes = {"floor_stray": dict(floor=True, stray=3000), "mm_offset": dict(units="mm", offset_m=2.0),

@@ -289,6 +289,35 @@ def test_kept_swap_is_followed_by_the_resets():
     assert err(fixed) < 0.025 and score < 0.2 * s_crossed, (err(fixed), err(crossed), score, s_crossed)
 
 
+def test_reset_stage_puts_back_an_arm_fitted_far_from_its_place():
+    """A body whose left arm is fitted raised over the head where the truth holds it down (as on fresh
+    wide 8002, arms 100 mm off) is repaired by the reset stage's whole arm at rest: the refinement alone
+    cannot bring the arm down through the local minimum, the reset then refined does."""
+    from types import SimpleNamespace
+
+    from meshreg import anny_fit, body, geometry
+    from meshreg.anny_params import AnnyParams
+    from meshreg.api import fit_score
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+
+    opts = anny_fit.FitOptions(iters=(10, 20, 30), scan_rounds=6)
+    labels, p = body.bone_labels(), AnnyParams.neutral()
+    p.pose[labels.index("upperarm01.L"), 1] = 0.4  # the arm lowered
+    p.pose[labels.index("lowerarm01.L"), 1] = -0.5
+    truth = p.vertices(canonical=True)
+    scan = SimpleNamespace(points=truth[::3], normals=geometry.vertex_normals(truth, body.faces())[::3])
+    wrong = AnnyParams.neutral()
+    wrong.pose[labels.index("upperarm01.L"), 1] = -2.2  # raised over the head
+    wrong = anny_fit.refine_to_scan(wrong, scan.points, None, None, opts, Deadline(), scan.normals)
+    arm = np.isin(body.vertex_parts(), [body.PART_NAMES.index("arms"), body.PART_NAMES.index("hands")])
+    err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1)[arm & (truth[:, 0] > 0)].mean()
+    s_wrong = fit_score(wrong.vertices(canonical=True), scan.points)
+    fixed, score, kept = hybrid.repair_limbs(wrong, s_wrong, scan, opts, Deadline(), ((hybrid.RESETS),), 1)
+    assert err(wrong) > 0.15 and kept == ["arm.L at rest"], (err(wrong), kept)
+    assert err(fixed) < 0.02 and score < 0.5 * s_wrong, (err(fixed), err(wrong), score, s_wrong)
+
+
 def test_refinement_stopped_early_is_the_shorter_refinement():
     """``refine_to_scan``'s ``stop``, asked after each round, ends the refinement there: stopped after
     its second round it is exactly the 2-round refinement (the repair drops its hopeless moves so,

@@ -18,13 +18,14 @@
    ``fit_score``, which there rewards bringing the unseen side near the seen points.
 4. On every full scan the legs, and the arms, are tried swapped left for right (``SWAPS``: refined
    this far, a body with crossed legs explains the scan almost as well as the truth: ``fit_score`` 8.9
-   against 5.4 mm on a held-out scan, under every threshold); where a swap is kept, a lower leg or
-   forearm put back at rest is tried next (``RESETS``: uncrossed, a knee is often bent the wrong way). If the refined body still explains a full
+   against 5.4 mm on a held-out scan, under every threshold); where a swap is kept, a lower leg,
+   forearm or whole arm put back at rest is tried next (``RESETS``: uncrossed, a knee is often bent the wrong way). If the refined body still explains a full
    scan poorly (``REPAIR_SCORE``), it is repaired
    (:func:`repair_limbs`): first the facing flipped (``FLIP``: LVD's gross failures on wide poses
    put the body front-to-back; measured on 18 wide scans, 464.5 -> 25.2, 397.1 -> 10.9 and 323.4 ->
-   67.8 mm), then the legs, or the arms, swapped left for right (crossed limbs), then a lower leg or forearm put
-   back at rest (a knee or elbow bent the wrong way), then the neck and head turned the other way
+   67.8 mm), then the legs, or the arms, swapped left for right (crossed limbs), then a lower leg, forearm or whole
+   arm put back at rest (a knee or elbow bent the wrong way; an arm fitted far from its place: measured on
+   fresh wide 8002, 109.2 -> 7.9 mm, BENCHMARKS "Session 20"), then the neck and head turned the other way
    (``HEAD_MIRROR``) or put back at rest (``HEAD_STAGE``), again while a pass keeps a move; a move
    that explains the scan better (by ``REPAIR_MIN_GAIN``) replaces the body, and in the first pass a
    move quick-ranked within ``REPAIR_SLACK`` of the body is refined fully to see. From ``HEAD_REPAIR_SCORE`` up to
@@ -114,14 +115,16 @@ def lvd_view(model, points: np.ndarray, tmpl, degrees: float):
 
 FLIP = "facing flipped"  # the repair's first stage (first pass only): the body facing the other way on the fitted skeleton
 SWAPS = ("legs swapped", "arms swapped")  # its second
-RESETS = ("lower leg.L at rest", "lower leg.R at rest", "forearm.L at rest", "forearm.R at rest")  # its third
+RESETS = ("lower leg.L at rest", "lower leg.R at rest", "forearm.L at rest", "forearm.R at rest", "arm.L at rest",
+          "arm.R at rest")  # its third (the whole leg at rest measured too, session 20: never kept, 3-9 s more a scan)
 HEAD_RESET = "head at rest"  # the single views' move: the neck and head (and the eyes) at rest
 HEAD_MIRROR = "head turned the other way"  # the neck and head's turn and tilt mirrored left for right
 HEAD_STAGE = (HEAD_MIRROR, HEAD_RESET)  # the full scans' fourth stage, and their only one from HEAD_REPAIR_SCORE up to REPAIR_SCORE
 STAGES = ((FLIP,), SWAPS, RESETS, HEAD_STAGE)
 HEAD_BONES = ("neck01", "neck02", "neck03", "head")
 RESET_TOP = {"lower leg.L at rest": "lowerleg01.L", "lower leg.R at rest": "lowerleg01.R", "forearm.L at rest": "lowerarm01.L",
-             "forearm.R at rest": "lowerarm01.R", HEAD_RESET: "neck01"}  # reset move -> the top bone it puts at rest
+             "forearm.R at rest": "lowerarm01.R", "arm.L at rest": "upperarm01.L", "arm.R at rest": "upperarm01.R",
+             HEAD_RESET: "neck01"}  # reset move -> the top bone it puts at rest
 
 
 def descendants(bone: str) -> np.ndarray:
