@@ -200,13 +200,20 @@ def test_mirror_vertices_is_the_left_right_symmetry():
     assert (m[m] == np.arange(len(m))).mean() > 0.99
 
 
+def _vertex_scan(truth):
+    """A scan of a body's vertices (V, 3): every third one, with its vertex normal."""
+    from types import SimpleNamespace
+
+    from meshreg import body, geometry
+
+    return SimpleNamespace(points=truth[::3], normals=geometry.vertex_normals(truth, body.faces())[::3])
+
+
 def _crossed_legs(opts):
     """A body with its legs apart (one lifted forward, one out to the side) and Anny fitted to it with
     its legs crossed (each leg on the other's place, as LVD does on some wide poses): (truth vertices
     (V, 3), legs and feet mask (V,), the crossed fit, the scan: every third truth vertex with normals)."""
-    from types import SimpleNamespace
-
-    from meshreg import anny_fit, body, geometry
+    from meshreg import anny_fit, body
     from meshreg.anny_params import AnnyParams
 
     p = AnnyParams.neutral()
@@ -218,7 +225,7 @@ def _crossed_legs(opts):
     crossed_target = truth.copy()
     crossed_target[legs] = truth[body.mirror_vertices()[legs]]
     crossed = anny_fit.fit_correspondences(crossed_target, None, opts)
-    scan = SimpleNamespace(points=truth[::3], normals=geometry.vertex_normals(truth, body.faces())[::3])
+    scan = _vertex_scan(truth)
     return truth, legs, crossed, scan
 
 
@@ -293,9 +300,7 @@ def test_reset_stage_puts_back_an_arm_fitted_far_from_its_place():
     """A body whose left arm is fitted raised over the head where the truth holds it down (as on fresh
     wide 8002, arms 100 mm off) is repaired by the reset stage's whole arm at rest: the refinement alone
     cannot bring the arm down through the local minimum, the reset then refined does."""
-    from types import SimpleNamespace
-
-    from meshreg import anny_fit, body, geometry
+    from meshreg import anny_fit, body
     from meshreg.anny_params import AnnyParams
     from meshreg.api import fit_score
     from meshreg.errors import Deadline
@@ -306,14 +311,14 @@ def test_reset_stage_puts_back_an_arm_fitted_far_from_its_place():
     p.pose[labels.index("upperarm01.L"), 1] = 0.4  # the arm lowered
     p.pose[labels.index("lowerarm01.L"), 1] = -0.5
     truth = p.vertices(canonical=True)
-    scan = SimpleNamespace(points=truth[::3], normals=geometry.vertex_normals(truth, body.faces())[::3])
+    scan = _vertex_scan(truth)
     wrong = AnnyParams.neutral()
     wrong.pose[labels.index("upperarm01.L"), 1] = -2.2  # raised over the head
     wrong = anny_fit.refine_to_scan(wrong, scan.points, None, None, opts, Deadline(), scan.normals)
     arm = np.isin(body.vertex_parts(), [body.PART_NAMES.index("arms"), body.PART_NAMES.index("hands")])
     err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1)[arm & (truth[:, 0] > 0)].mean()
     s_wrong = fit_score(wrong.vertices(canonical=True), scan.points)
-    fixed, score, kept = hybrid.repair_limbs(wrong, s_wrong, scan, opts, Deadline(), ((hybrid.RESETS),), 1)
+    fixed, score, kept = hybrid.repair_limbs(wrong, s_wrong, scan, opts, Deadline(), (hybrid.RESETS,), 1)
     assert err(wrong) > 0.15 and kept == ["arm.L at rest"], (err(wrong), kept)
     assert err(fixed) < 0.02 and score < 0.5 * s_wrong, (err(fixed), err(wrong), score, s_wrong)
 
@@ -439,9 +444,7 @@ def test_repair_flips_a_body_fitted_facing_backwards():
     """A body fitted facing the wrong way (its skeleton mirrored onto the scan's, as a front-to-back
     confusion of LVD leaves it) is turned round by the repair's flip: the flipped body explains the
     scan better and is nearer the truth."""
-    from types import SimpleNamespace
-
-    from meshreg import anny_fit, body, geometry
+    from meshreg import anny_fit, body
     from meshreg.anny_params import AnnyParams
     from meshreg.api import fit_score
     from meshreg.errors import Deadline
@@ -453,7 +456,7 @@ def test_repair_flips_a_body_fitted_facing_backwards():
     p.pose[labels.index("lowerleg01.L")] = [0.6, 0.0, 0.0]
     p.pose[labels.index("upperarm01.R")] = [0.0, 0.6, 0.0]
     truth = p.vertices(canonical=True)
-    scan = SimpleNamespace(points=truth[::3], normals=geometry.vertex_normals(truth, body.faces())[::3])
+    scan = _vertex_scan(truth)
     opts = anny_fit.FitOptions(scan_rounds=4)
     backwards = hybrid.limb_move(p, hybrid.FLIP, opts, Deadline())  # the wrong facing, on the true skeleton
     backwards = anny_fit.refine_to_scan(backwards, scan.points, None, None, opts, Deadline(), scan.normals)
