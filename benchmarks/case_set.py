@@ -87,7 +87,7 @@ def run_case(name: str, opts, seed: int) -> dict:
             "seconds": round(sec, 1), "limb_repairs": a.get("limb_repairs"), "choice": a.get("hybrid_choice"),
             "timings": {k: round(v, 2) for k, v in reg.timings.items()}, "fit_quality": reg.info.get("fit_quality"),
             "hybrid_scores": a.get("hybrid_scores"), "scores_are": a.get("scores_are"), "one_sidedness": a.get("scan_one_sidedness"),
-            "lvd_view": a.get("lvd_view"), "anny_fit_scores": a.get("anny_fit_scores"), "anny_body_score": a.get("anny_body_score")}
+            "lvd_view": a.get("lvd_view"), "second_opinion": a.get("second_opinion"), "anny_fit_scores": a.get("anny_fit_scores"), "anny_body_score": a.get("anny_body_score")}
 
 
 def summarise(rows: list) -> dict:

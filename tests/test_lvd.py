@@ -157,8 +157,31 @@ def test_register_default_is_hybrid_end_to_end():
     assert pa["anny_max_joint_deg"] < hybrid.MILD_POSE_DEG and pa["scan_one_sidedness"] < hybrid.PARTIAL_SIDEDNESS, pa
     assert ("nicp" in pa["hybrid_scores"]) == (pa["hybrid_scores"]["anny"] > hybrid.MILD_FALLBACK_SCORE), pa
     assert np.linalg.norm(reg.vertices - case.gt, axis=1).mean() < 0.012
+    assert not reg.info["fit_quality"]["suspect"] and "second_opinion" not in pa  # a good fit gets no second opinion
     lvd = register(case.scan, method="lvd")
     assert lvd.method == "lvd" and np.isfinite(lvd.vertices).all()
+
+
+def test_suspect_full_scan_gets_a_second_opinion(monkeypatch):
+    """A full scan whose hybrid result is ``suspect`` is registered again with L-BFGS started afresh
+    every round (the refinement before session 21), reusing LVD's views, and the result explaining the
+    scan better is kept (here the first result is declared suspect; measured on the case sets: sparse
+    7110 20.6 -> 5.8 mm and fresh 8001 21.9 -> 5.3 mm by the second opinion)."""
+    from meshreg import api, register
+    from meshreg.methods import hybrid
+    from meshreg.methods.lvd import infer
+    from meshreg.synth import SynthOptions, body_case
+
+    quality, calls = api.fit_quality, []
+    monkeypatch.setattr(api, "fit_quality", lambda v, p, n: {**quality(v, p, n), "suspect": not calls.append(1) and len(calls) == 1})
+    predict, lvd_runs = infer.predict, []
+    monkeypatch.setattr(infer, "predict", lambda *a, **k: lvd_runs.append(1) or predict(*a, **k))
+    reg = register(body_case(78, SynthOptions(kind="points", n_points=20_000)).scan)
+    second = reg.info["prealign"]["second_opinion"]
+    scores = (second["kept_curvature_score"], second["afresh_score"])
+    assert np.isfinite(scores).all() and second["chosen"] == ("kept_curvature", "afresh")[int(scores[1] < scores[0])], second
+    assert "second_opinion" in reg.timings and len(lvd_runs) == len(reg.info["prealign"]["anny_fit_scores"])  # views reused
+    assert hybrid.FULL_SCAN_REFINEMENT["scan_keep_curvature"]
 
 
 def test_one_sidedness_tells_single_view_scans_from_full_ones():
@@ -379,7 +402,8 @@ def test_full_scan_refinement_slides_further_per_round():
     after = anny_fit.refine_to_scan(AnnyParams.neutral(), scan.points, None, None, new, Deadline(), scan.normals)
     start = err(AnnyParams.neutral())
     assert err(after) < 0.8 * err(before) < 0.8 * start, (err(after), err(before), start)
-    off = dataclasses.replace(new, scan_plane_both=False, scan_sigma_start=0.0, scan_reach_start=0.0, scan_precondition=False)
+    off = dataclasses.replace(new, scan_plane_both=False, scan_sigma_start=0.0, scan_reach_start=0.0, scan_precondition=False,
+                              scan_keep_curvature=False)
     again = anny_fit.refine_to_scan(AnnyParams.neutral(), scan.points, None, None, off, Deadline(), scan.normals)
     np.testing.assert_array_equal(again.vertices(canonical=True), before.vertices(canonical=True))
 
@@ -417,6 +441,36 @@ def test_preconditioned_refinement_gets_nearer_in_the_same_rounds():
     assert float(scales["trans"]) == 1.0
     for k in ("pose", "rot", "u"):
         assert torch.isfinite(scales[k]).all() and (scales[k] > 0).all(), k
+
+
+def test_kept_curvature_gets_nearer_in_the_same_rounds():
+    """L-BFGS keeping its curvature pairs from one ICP round to the next (once the robust scale and
+    reach stop annealing) brings a body started at rest nearer a posed truth in the same rounds than
+    L-BFGS started afresh each round (measured on the 24 full scans of ``case_set.py``, the body
+    refined from LVD's explained one, 24 rounds: median 7.79 -> 6.41 mm, better on 16, worse on 5, all
+    of them bodies 20-460 mm off that the repair takes on); with it off every round starts afresh."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from meshreg import anny_fit, body, geometry
+    from meshreg.anny_params import AnnyParams
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+
+    p = AnnyParams.neutral()
+    labels = body.bone_labels()
+    p.pose[labels.index("upperarm01.L")] = [0.0, 0.0, 0.6]
+    p.pose[labels.index("lowerarm01.R")] = [0.0, 0.5, 0.3]
+    p.pose[labels.index("upperleg01.R")] = [-0.5, 0.0, 0.0]
+    truth = p.vertices(canonical=True)
+    rng = np.random.default_rng(1)
+    scan = SimpleNamespace(points=truth[::3] + rng.normal(size=truth[::3].shape) * 0.002,
+                           normals=geometry.vertex_normals(truth, body.faces())[::3])
+    err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1).mean()
+    on = anny_fit.FitOptions(**{**hybrid.FULL_SCAN_REFINEMENT, "scan_rounds": 12})
+    off = dataclasses.replace(on, scan_keep_curvature=False)
+    fits = [anny_fit.refine_to_scan(AnnyParams.neutral(), scan.points, None, None, o, Deadline(), scan.normals) for o in (on, off)]
+    assert err(fits[0]) < 0.9 * err(fits[1]), [err(f) for f in fits]  # 2.06 against 2.58 mm
 
 
 def test_preconditioning_keeps_the_minimum():

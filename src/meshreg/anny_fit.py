@@ -58,6 +58,7 @@ class FitOptions:
     scan_reach_start: float = 0.0  # > SCAN_REACH: its body -> scan matching radius starts here (m), x scan_anneal a round
     scan_anneal: float = 0.8
     scan_precondition: bool = False  # scan refinement: L-BFGS on variables scaled by _Problem.scales (the hybrid: on)
+    scan_keep_curvature: bool = False  # scan refinement: L-BFGS keeps its curvature pairs from round to round (the hybrid: full scans)
 
     def as_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
@@ -109,6 +110,11 @@ class _Problem:
         self.rest_mask[groups["rest"]] = 1.0
         self.groups = groups
         self.frame, self.info = params.frame, dict(params.info)
+        self._kept = None  # (key, leaves, L-BFGS) of the last run with keep (run)
+
+    def forget(self):
+        """The next :meth:`run` starts L-BFGS afresh (its objective changed in form)."""
+        self._kept = None
 
     def phenotype(self):
         return 0.5 + 0.5 * torch.sin(self.u)
@@ -160,17 +166,33 @@ class _Problem:
         inv = lambda d: torch.as_tensor(1.0 / np.sqrt(np.asarray(d, np.float64) + PRECONDITION_FLOOR))
         return {"pose": inv(d_pose)[:, None], "rot": inv(d_rot), "trans": torch.ones((), dtype=torch.float64), "u": inv(d_u.numpy())}
 
-    def run(self, loss_fn, variables, bones, iters, of=None, scales=None):
+    def run(self, loss_fn, variables, bones, iters, of=None, scales=None, keep=False):
         """L-BFGS on ``variables`` (names), the pose restricted to ``bones`` (indices), of ``loss_fn``
         applied to ``of(rest)`` (default :meth:`body`); returns the last loss. ``scales``: of
         :meth:`scales`: L-BFGS then runs on the variables divided by them (preconditioned: its first
-        steps, with no curvature learnt yet, move every part of the body alike)."""
+        steps, with no curvature learnt yet, move every part of the body alike). ``keep``: go on from
+        the L-BFGS state of the last run with ``keep`` on the same variables, bones, scales and
+        iterations (its curvature pairs: the next ICP round's objective, matched anew, is nearly the
+        same), unless :meth:`forget` was called since; no pair is formed across the two objectives."""
         mask = torch.zeros(self.pose.shape[0], 1, dtype=torch.float64)
         if bones is not None and len(bones):
             mask[bones] = 1.0
         scale = {k: x for k, x in (scales or {}).items() if k in variables}
-        leaves = {k: (getattr(self, k).detach() / scale[k]).requires_grad_() if k in scale else getattr(self, k) for k in variables}
-        tensors = [leaves[k] for k in variables]
+        key = (tuple(variables), id(scales), None if bones is None else np.asarray(bones).tobytes(), iters)
+        kept = self._kept if keep and self._kept is not None and self._kept[0] == key else None
+        if kept is not None:
+            _, leaves, opt = kept
+            with torch.no_grad():
+                for k in variables:  # the variables as they stand (the leaves L-BFGS holds are reused)
+                    leaves[k].copy_(getattr(self, k).detach() / scale[k] if k in scale else getattr(self, k).detach())
+            state = opt.state[opt._params[0]]
+            if "d" in state:  # a zero last step: the first iteration forms no curvature pair across the change
+                state["d"] = torch.zeros_like(state["d"])
+        else:
+            leaves = {k: (getattr(self, k).detach() / scale[k]).requires_grad_() if k in scale else getattr(self, k) for k in variables}
+            opt = torch.optim.LBFGS([leaves[k] for k in variables], lr=1.0, max_iter=iters, history_size=20,
+                                    line_search_fn="strong_wolfe", tolerance_grad=1e-10, tolerance_change=1e-13)
+        self._kept = (key, leaves, opt) if keep else None
         rest, linear = None, None
         if "u" not in variables:  # the phenotype is held: its rest model once
             from meshreg.anny_params import rest_model
@@ -184,8 +206,6 @@ class _Problem:
             if self.sub is not None:
                 full, sub = linear, torch.as_tensor(self.sub)
                 linear = lambda ph: (lambda r: {**r, "rest_vertices": r["rest_vertices"][:, sub]})(full(ph))
-        opt = torch.optim.LBFGS(tensors, lr=1.0, max_iter=iters, history_size=20, line_search_fn="strong_wolfe",
-                                tolerance_grad=1e-10, tolerance_change=1e-13)
         last = [np.inf]
 
         def closure():
@@ -488,6 +508,13 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     curvature learnt, and unscaled its first steps turn a finger as readily as the hips (measured on the
     same 6 scans, 24 rounds: body V2V 7.2 / 3.6 / 10.0 / 10.6 / 26.2 / 12.9 -> 4.9 / 2.4 / 8.6 / 6.6 / 19.9 /
     8.6 mm, ``fit_score`` lower on all 6; median 11.0 mm after 16 rounds scaled, 10.3 after 24 unscaled).
+    With ``opts.scan_keep_curvature`` L-BFGS goes on from one round's curvature pairs into the next
+    (:meth:`_Problem.run` ``keep``) while the robust scale, the reach and the pull stay as they were: a
+    fresh L-BFGS starts each round with a steepest-descent step (measured on the 24 full scans of
+    ``case_set.py``, the first refinement, 24 rounds: body V2V median 7.79 -> 6.41 mm, better on 16,
+    worse on 5, all bodies 20-460 mm off; on 24 single views the hybrid got worse, median 15.6 -> 18.5 mm,
+    and in the limb repair, from bodies far off, it led two wide scans to worse moves; BENCHMARKS
+    "Session 21").
     ``stop``: (round index, AnnyParams) -> bool, asked after each round but the last; True ends the
     refinement there (``info["scan_refinement"]`` then has fewer rounds).
     """
@@ -515,9 +542,11 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     faces = body_faces()
     body_n = None  # (V, 3) the body's vertex normals this round (scan_plane_both)
     scales = prob.scales() if opts.scan_precondition else None  # once: the lever arms barely change (measured as good as every round)
+    last_objective = None
     for r in range(opts.scan_rounds):
         deadline.check("the Anny fit (scan refinement)")
         decay = opts.scan_anneal**r
+        reach = max(SCAN_REACH, opts.scan_reach_start * decay)
         if match_normals:  # the normals and what the camera sees need the whole body
             if sub is None:
                 with torch.no_grad():
@@ -537,7 +566,7 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
                 v = prob.body().numpy()
             d_v, near_v = cKDTree(v).query(pts, workers=2)  # scan -> body
             d_b, near_p = tree.query(v, workers=2)  # body -> scan
-            ok = d_b < max(SCAN_REACH, opts.scan_reach_start * decay)
+            ok = d_b < reach
             if opts.scan_plane_both:
                 full_v = v if sub is None else prob.params().vertices(canonical=True)
                 body_n = torch.as_tensor(geometry.vertex_normals(full_v, faces)[slice(None) if sub is None else sub])
@@ -545,8 +574,11 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
         nv, npt = torch.as_tensor(near_v[seen.numpy()]), torch.as_tensor(near_p[ok])
         ok_t = torch.as_tensor(np.flatnonzero(ok))
         sig = max(opts.sigma, opts.scan_sigma_start * decay)
-
         cw = opts.scan_corr_weight * max(0.0, 1.0 - r / max(1.0, opts.scan_corr_rounds))
+        objective = (sig, reach, cw > 0)  # while annealed or pulled, each round's curvature is new
+        if objective != last_objective:
+            prob.forget()
+        last_objective = objective
 
         def loss(body):
             if len(nv) and body_n is not None:  # point to plane along the body's normals
@@ -563,7 +595,7 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
             return e
 
         variables = ["u", "rot", "trans", "pose"] if r % opts.scan_shape_every == 0 else ["rot", "trans", "pose"]
-        val = prob.run(loss, variables, everything, opts.scan_iters, scales=scales)
+        val = prob.run(loss, variables, everything, opts.scan_iters, scales=scales, keep=opts.scan_keep_curvature)
         history.append({"round": r, "loss": val, "matched_vertices": int(ok.sum())})
         if stop is not None and r + 1 < opts.scan_rounds and stop(r, prob.params()):
             break

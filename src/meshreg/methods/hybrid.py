@@ -10,7 +10,8 @@
 3. The better-explaining body (``fit_score`` on the scan) is refined on the scan's surface
    (ICP rounds on the parametric body; on a full scan ``FULL_SCAN_REFINEMENT``: 24 rounds, point to
    plane both ways, the robust scale and reach annealed, L-BFGS on variables scaled so that each moves
-   the body about alike (``scan_precondition``), which brings it much nearer the truth than 12
+   the body about alike (``scan_precondition``) and keeping its curvature pairs from round to round once
+   the annealing ends (``scan_keep_curvature``), which brings it much nearer the truth than 12
    rounds matched point to point one way did; on a single-view scan, :func:`one_sidedness`
    (``SINGLE_VIEW_REFINEMENT``: 12 rounds, preconditioned), only points whose normals agree are
    matched, and only the body's vertices the scan's camera could see). On a
@@ -46,6 +47,10 @@
    single-view scan ``fit_score`` cannot see NICP slide the unseen side, so there NICP alone wins
    only where it barely moved the template (``SINGLE_VIEW_MAX_MOVE``: the body stands near rest)
    and explains the scan about as well.
+7. On a full scan whose result is ``suspect`` (:func:`meshreg.api.fit_quality`), steps 3-6 run again
+   with L-BFGS started afresh every round (session 20's refinement: on bodies far off the kept
+   curvature converges elsewhere, not always nearer; measured on 71 full scans, BENCHMARKS "Session 21")
+   and the result explaining the scan better is kept (``second_opinion`` in the report).
 """
 from __future__ import annotations
 
@@ -80,7 +85,8 @@ HOPELESS_ROUNDS, HOPELESS_RATIO = 1, 2.0  # a move scoring above this times the 
 # full scans' refinement (the first and the repair's full ones): 24 rounds, point to plane both ways, the robust scale and
 # reach annealed from 10 / 15 cm (measured on 24 full scans: median 6.46 -> 5.79 mm, BENCHMARKS "Session 17"), preconditioned
 # (5.79 -> 5.14 mm, median 18.0 -> 12.1 s; with the quick ranking too, as here: "Session 18")
-FULL_SCAN_REFINEMENT = dict(scan_rounds=24, scan_plane_both=True, scan_sigma_start=0.1, scan_reach_start=0.15, scan_precondition=True)
+FULL_SCAN_REFINEMENT = dict(scan_rounds=24, scan_plane_both=True, scan_sigma_start=0.1, scan_reach_start=0.15, scan_precondition=True,
+                            scan_keep_curvature=True)  # L-BFGS's curvature kept from round to round (BENCHMARKS "Session 21")
 # single views' refinement: 12 rounds, preconditioned (measured on 24 single views: mean 25.3 -> 22.7 mm, median 20.1 -> 15.6,
 # 18 better / 5 worse, BENCHMARKS "Session 18")
 SINGLE_VIEW_REFINEMENT = dict(scan_precondition=True)
@@ -269,7 +275,33 @@ def max_limb_deg(params) -> float:
 
 def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     """The hybrid on a prepared target (canonical frame). Returns the dict of ``api._nicp_pipeline``
-    (template, result, history, align, landmarks) plus ``lvd`` info."""
+    (template, result, history, align, landmarks) plus ``lvd`` info. A suspect full-scan result gets
+    a second opinion (step 7 of the module's description)."""
+    from meshreg.api import fit_quality, fit_score
+
+    cache = {}  # LVD's predictions and their explained bodies, shared by the second opinion
+    fit = _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache, keep=True)
+    info = fit["align"]
+    if info["scores_are"] != "fit_score" or not fit_quality(fit["result"][0], target.points, "anny")["suspect"]:
+        return fit
+    if progress:
+        print("hybrid: the fit is suspect: refining again with L-BFGS started afresh every round ...", file=sys.stderr, flush=True)
+    t, other_timings = time.perf_counter(), {}
+    other = _run(tmpl, target, model, opts, lm, seed, progress, deadline, other_timings, cache, keep=False)
+    timings["second_opinion"] = time.perf_counter() - t
+    scores = [fit_score(f["result"][0], target.points) for f in (fit, other)]
+    chosen = int(scores[1] < scores[0])
+    second = {"kept_curvature_score": round(scores[0], 5), "afresh_score": round(scores[1], 5),
+              "chosen": ("kept_curvature", "afresh")[chosen], "afresh_limb_repairs": other["align"].get("limb_repairs")}
+    fit = (fit, other)[chosen]
+    fit["align"]["second_opinion"] = second
+    return fit
+
+
+def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache, keep):
+    """Steps 1-6 of the module's description; ``cache``: of LVD's views (degrees ->
+    prediction, explained body) that a second run reuses; ``keep``: ``scan_keep_curvature`` on full
+    scans."""
     from meshreg import anny_fit, body
     from meshreg.api import _nicp_pipeline, fit_score, run_nicp, view_score
 
@@ -284,8 +316,11 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
         judge = lambda v: fit_score(v, target.points)
     rough = {}  # fit_score of each view's fit and of the refined body ("body"), for the thresholds
     # on a single-view scan the refinement matches only points whose normals agree (no front-to-back matches)
-    fo = anny_fit.FitOptions(iters=FIT_ITERS, scan_normal_match=partial, **(SINGLE_VIEW_REFINEMENT if partial else FULL_SCAN_REFINEMENT))
-    fits, predictions = {}, {}  # by view (degrees): [score, params, vertices, confidence, refined], LVD's output
+    refinement = SINGLE_VIEW_REFINEMENT if partial else {**FULL_SCAN_REFINEMENT, "scan_keep_curvature": keep}
+    fo = anny_fit.FitOptions(iters=FIT_ITERS, scan_normal_match=partial, **refinement)
+    fits = {}  # by view (degrees): [score, params, vertices, confidence, refined]
+    predictions = cache.setdefault("lvd", {})  # by view: LVD's output
+    explained = cache.setdefault("anny", {})  # by view: (score, params, rough score) of its explained body
 
     def try_views(views):
         for deg in views:
@@ -297,11 +332,15 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
                 timings["lvd"] = timings.get("lvd", 0.0) + time.perf_counter() - t
                 deadline.check("LVD")
             v, conf, _ = predictions[deg]
-            t = time.perf_counter()
-            params = anny_fit.fit_correspondences(v, conf, fo, deadline=deadline)
-            fits[deg] = [judge(params.vertices(canonical=True)), params, v, conf, None]
-            rough[deg] = fits[deg][0] if not partial else fit_score(params.vertices(canonical=True), target.points)
-            timings["anny_fit"] = timings.get("anny_fit", 0.0) + time.perf_counter() - t
+            if deg not in explained:
+                t = time.perf_counter()
+                params = anny_fit.fit_correspondences(v, conf, fo, deadline=deadline)
+                b = params.vertices(canonical=True)
+                score = judge(b)
+                explained[deg] = (score, params, score if not partial else fit_score(b, target.points))
+                timings["anny_fit"] = timings.get("anny_fit", 0.0) + time.perf_counter() - t
+            score, params, rough[deg] = explained[deg]
+            fits[deg] = [score, params, v, conf, None]
 
     def refine_best():
         best = min(fits, key=lambda k: fits[k][0])
