@@ -412,7 +412,8 @@ def test_preconditioned_refinement_gets_nearer_in_the_same_rounds():
     """L-BFGS on the variables scaled by ``_Problem.scales`` (each moving the body about alike) brings a
     body of the right shape started at rest nearer a posed truth in the same rounds of the full scans'
     refinement than on the raw variables (measured on 6 scans from LVD's explained body after 24 rounds:
-    median 10.3 -> 7.6 mm, better on all 6), and the scales are finite and positive, 1 for the
+    median 10.3 -> 7.6 mm, better on all 6), and so does its keeping the curvature pairs from round to
+    round against starting afresh each round; the scales are finite and positive, 1 for the
     translation. (With the phenotype far off as well, 240 mm at the start, it is slower: 12.4 -> 19.7 mm
     after 12 rounds; the hybrid starts from LVD's explained phenotype.)"""
     import dataclasses
@@ -434,43 +435,18 @@ def test_preconditioned_refinement_gets_nearer_in_the_same_rounds():
                            normals=geometry.vertex_normals(truth, body.faces())[::3])
     err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1).mean()
     on = anny_fit.FitOptions(**{**hybrid.FULL_SCAN_REFINEMENT, "scan_rounds": 12})
-    off = dataclasses.replace(on, scan_precondition=False)
-    fits = [anny_fit.refine_to_scan(AnnyParams.neutral(), scan.points, None, None, o, Deadline(), scan.normals) for o in (on, off)]
-    assert err(fits[0]) < 0.85 * err(fits[1]) < 0.1 * err(AnnyParams.neutral()), [err(f) for f in fits]  # 2.6, 3.5, 83.1 mm
+    unscaled, afresh = (dataclasses.replace(on, **{k: False}) for k in ("scan_precondition", "scan_keep_curvature"))
+    fits = [anny_fit.refine_to_scan(AnnyParams.neutral(), scan.points, None, None, o, Deadline(), scan.normals) for o in (on, unscaled, afresh)]
+    errs = [err(f) for f in fits]
+    assert errs[0] < 0.85 * errs[1] < 0.1 * err(AnnyParams.neutral()), errs
+    # L-BFGS keeping its curvature pairs from round to round (once the robust scale and reach stop annealing)
+    # against L-BFGS afresh each round (measured on the 24 full scans of case_set.py, the first refinement,
+    # 24 rounds: median 7.79 -> 6.41 mm, better on 16, worse on 5, all bodies 20-460 mm off)
+    assert errs[0] < 0.9 * errs[2], errs  # 2.06 against 2.58 mm
     scales = anny_fit._Problem(AnnyParams.neutral(), on).scales()
     assert float(scales["trans"]) == 1.0
     for k in ("pose", "rot", "u"):
         assert torch.isfinite(scales[k]).all() and (scales[k] > 0).all(), k
-
-
-def test_kept_curvature_gets_nearer_in_the_same_rounds():
-    """L-BFGS keeping its curvature pairs from one ICP round to the next (once the robust scale and
-    reach stop annealing) brings a body started at rest nearer a posed truth in the same rounds than
-    L-BFGS started afresh each round (measured on the 24 full scans of ``case_set.py``, the body
-    refined from LVD's explained one, 24 rounds: median 7.79 -> 6.41 mm, better on 16, worse on 5, all
-    of them bodies 20-460 mm off that the repair takes on); with it off every round starts afresh."""
-    import dataclasses
-    from types import SimpleNamespace
-
-    from meshreg import anny_fit, body, geometry
-    from meshreg.anny_params import AnnyParams
-    from meshreg.errors import Deadline
-    from meshreg.methods import hybrid
-
-    p = AnnyParams.neutral()
-    labels = body.bone_labels()
-    p.pose[labels.index("upperarm01.L")] = [0.0, 0.0, 0.6]
-    p.pose[labels.index("lowerarm01.R")] = [0.0, 0.5, 0.3]
-    p.pose[labels.index("upperleg01.R")] = [-0.5, 0.0, 0.0]
-    truth = p.vertices(canonical=True)
-    rng = np.random.default_rng(1)
-    scan = SimpleNamespace(points=truth[::3] + rng.normal(size=truth[::3].shape) * 0.002,
-                           normals=geometry.vertex_normals(truth, body.faces())[::3])
-    err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1).mean()
-    on = anny_fit.FitOptions(**{**hybrid.FULL_SCAN_REFINEMENT, "scan_rounds": 12})
-    off = dataclasses.replace(on, scan_keep_curvature=False)
-    fits = [anny_fit.refine_to_scan(AnnyParams.neutral(), scan.points, None, None, o, Deadline(), scan.normals) for o in (on, off)]
-    assert err(fits[0]) < 0.9 * err(fits[1]), [err(f) for f in fits]  # 2.06 against 2.58 mm
 
 
 def test_preconditioning_keeps_the_minimum():
