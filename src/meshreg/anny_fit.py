@@ -509,12 +509,11 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     same 6 scans, 24 rounds: body V2V 7.2 / 3.6 / 10.0 / 10.6 / 26.2 / 12.9 -> 4.9 / 2.4 / 8.6 / 6.6 / 19.9 /
     8.6 mm, ``fit_score`` lower on all 6; median 11.0 mm after 16 rounds scaled, 10.3 after 24 unscaled).
     With ``opts.scan_keep_curvature`` L-BFGS goes on from one round's curvature pairs into the next
-    (:meth:`_Problem.run` ``keep``) while the robust scale, the reach and the pull stay as they were: a
-    fresh L-BFGS starts each round with a steepest-descent step (measured on the 24 full scans of
-    ``case_set.py``, the first refinement, 24 rounds: body V2V median 7.79 -> 6.41 mm, better on 16,
-    worse on 5, all bodies 20-460 mm off; on 24 single views the hybrid got worse, median 15.6 -> 18.5 mm,
-    and in the limb repair, from bodies far off, it led two wide scans to worse moves; BENCHMARKS
-    "Session 21").
+    (:meth:`_Problem.run` ``keep``) for as long as the robust scale, the reach and the pull stay as they
+    were; otherwise each round starts a fresh L-BFGS, whose first step is steepest descent (measured on
+    the 24 full scans of ``case_set.py``, the first refinement, 24 rounds: body V2V median 7.79 -> 6.41 mm,
+    better on 16, worse on 5, all bodies 20-460 mm off; on 24 single views the hybrid got worse, median
+    15.6 -> 18.5 mm, so it is off there; BENCHMARKS "Session 21").
     ``stop``: (round index, AnnyParams) -> bool, asked after each round but the last; True ends the
     refinement there (``info["scan_refinement"]`` then has fewer rounds).
     """
