@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import json
 
 import numpy as np
@@ -211,67 +212,130 @@ def rest_model(phenotype, vertices: np.ndarray | None = None) -> dict:
     ``vertices``: indices (K,) of the vertices wanted; rest_vertices is then (B, K, 3), computed
     on those alone (the blendshapes are most of the rest model's cost), the bones exactly as Anny's.
     Differentiable, with the gradients written out: the blendshape coefficients and the vertices from
-    :class:`_RestShape` (the coefficients' phenotype Jacobian formed in the forward pass), the bones
+    :class:`_RestShape` (Anny's coefficients as a polynomial in each cell of its anchor grid), the bones
     from :class:`_RestBones`.
     """
     from meshreg import body
 
     m = body.anny_model()
-    if m.bone_orientation != "cached" or m.rest_orientation_refiner is not None:  # not Anny 0.6.2's default: Anny's own
+    if m.bone_orientation != "cached" or m.rest_orientation_refiner is not None or m.extrapolate_phenotypes:  # not Anny 0.6.2's default: Anny's own
         _, ph, lc, fa = m.get_tensor_inputs(None, phenotype.to(m.dtype), None, None)
         out = m.get_rest_model(m._get_phenotype_blendshape_coefficients(ph, lc, fa))
         if vertices is not None:
             out = {**out, "rest_vertices": out["rest_vertices"][:, torch.as_tensor(vertices)]}
         return out
-    sub = _subset(b"" if vertices is None else np.asarray(vertices, np.int64).tobytes())  # Anny's "cached" bone orientation (0.6.2)
-    coeffs, rest_v = _RestShape.apply(phenotype.to(m.dtype), sub["template"], sub["blendshapes"])
+    key = b"" if vertices is None else np.asarray(vertices, np.int64).tobytes()  # Anny's "cached" bone orientation (0.6.2)
+    coeffs, rest_v = _RestShape.apply(phenotype.to(m.dtype), key)
     poses = _RestBones.apply(coeffs)
     return {"rest_vertices": rest_v, "rest_bone_heads": poses[..., :3, 3], "rest_bone_poses": poses}
 
 
-JACOBIAN_BATCH = 2  # up to this many phenotypes with a gradient, _RestShape forms the vertices' Jacobian (B, 6, K * 3) with them
-PHENOTYPE_STEP = 1e-5  # the finite difference of _RestShape's Jacobian (exact: Anny is multilinear in each cell)
+JACOBIAN_BATCH = 2  # up to this many phenotypes with a gradient, _RestShape forms the vertices' Jacobian (B, 6, K * 3) in its forward pass
 
 
 class _RestShape(torch.autograd.Function):
-    """Phenotypes (B, 6) -> (blendshape coefficients (B, C), rest vertices (B, K, 3)) = template +
-    coefficients @ blendshapes. Anny's coefficients are piecewise multilinear in the phenotype, so
-    a finite difference in each coordinate is their exact derivative (to 1e-11 inside a cell): the
-    forward pass evaluates the coefficients of the 7 phenotypes (B, 7 of them) together without
-    autograd's bookkeeping of Anny's ~200 small operations, and keeps their Jacobian (B, 6, C). With a
-    gradient wanted for at most ``JACOBIAN_BATCH`` phenotypes it also forms the rest vertices' Jacobian
-    (B, 6, K * 3) in the same product: the blendshapes (45 MB) are read once per evaluation, not twice
-    (the product is bound by memory, 1 ms each way on this CPU)."""
+    """Phenotypes (B, 6) -> (blendshape coefficients (B, C), rest vertices (B, K, 3)).
+
+    Anny's coefficients are multilinear in the phenotype inside each cell of its anchor grid (per
+    phenotype, the segment between two anchors), so there they are a polynomial with one term per
+    subset S of the 6 phenotypes: coefficients = sum_S prod_{f in S} t_f A_S, t the position in the
+    cell (0-1 per phenotype). :func:`_cell` finds the A_S from Anny's own coefficients at the cell's
+    64 corners; only 31 are non-zero (height, for one, multiplies age alone), so the rest vertices
+    are a product with 31 rows (:func:`_cell_vertices`) instead of Anny's 136 blendshapes, and with
+    the phenotype Jacobian in the same pass (7 rows: the value and 6 derivatives) the rows are read
+    once per evaluation. The product is bound by memory: 0.6 ms here, against 2.4 ms through the
+    blendshapes, and Anny's ~200 small operations for the coefficients (1.2 ms) are gone."""
 
     @staticmethod
-    def forward(ctx, phenotype, template, blendshapes):
-        from meshreg import body
-
-        m = body.anny_model()
-        b, n_ph = phenotype.shape
-        # backward differences (forward ones at 0): at an anchor this is the slope of the segment below,
-        # as Anny's own derivative (its interpolation puts a value on an anchor into the segment below)
-        step = torch.where(phenotype - PHENOTYPE_STEP >= 0.0, -PHENOTYPE_STEP, PHENOTYPE_STEP)  # (B, 6)
-        batch = torch.cat([phenotype[:, None], phenotype[:, None] + torch.diag_embed(step)], 1).reshape(-1, n_ph)
-        _, ph, lc, fa = m.get_tensor_inputs(None, batch, None, None)
-        c = m._get_phenotype_blendshape_coefficients(ph, lc, fa).reshape(b, n_ph + 1, -1)  # (B, 7, C)
-        c0, dc = c[:, 0].contiguous(), (c[:, 1:] - c[:, :1]) / step[..., None]  # (B, C), (B, 6, C)
-        if ctx.needs_input_grad[0] and b <= JACOBIAN_BATCH:  # the vertices' phenotype Jacobian in the same pass
-            rows = torch.cat([c0[:, None], dc], 1).reshape(-1, c.shape[-1]) @ blendshapes  # (B * 7, K * 3)
-            rows = rows.reshape(b, n_ph + 1, -1)
-            ctx.save_for_backward(dc, rows[:, 1:], None)
-            return c0, (template.reshape(1, -1) + rows[:, 0]).reshape(b, -1, 3)
-        ctx.save_for_backward(dc, None, blendshapes)
-        return c0, (template.reshape(1, -1) + c0 @ blendshapes).reshape(b, -1, 3)
+    def forward(ctx, phenotype, key):
+        b = phenotype.shape[0]
+        grad = ctx.needs_input_grad[0]
+        c0, dc, verts, saved = [], [], [], []
+        for p in phenotype.detach().numpy():
+            seg, w, dw = _cell_weights(p)
+            cell, a_v = _cell(seg), _cell_vertices(seg, key)  # a_v: (S, K * 3)
+            c0.append(w @ cell["coeffs"])  # (C,)
+            dc.append(dw @ cell["coeffs"])  # (6, C)
+            if grad and b <= JACOBIAN_BATCH:
+                rows = torch.from_numpy(np.concatenate([w[None], dw])) @ a_v  # (7, K * 3)
+                verts.append(rows[0])
+                saved.append(rows[1:])
+            else:
+                verts.append(torch.from_numpy(w) @ a_v)
+                saved.append((torch.from_numpy(dw), a_v))
+        dc = torch.from_numpy(np.stack(dc))
+        ctx.dc, ctx.rows = dc, saved
+        return torch.from_numpy(np.stack(c0)), torch.stack(verts).reshape(b, -1, 3)
 
     @staticmethod
     def backward(ctx, g_coeffs, g_vertices):
-        dc, jac, blendshapes = ctx.saved_tensors
-        g_ph = torch.einsum("bkc,bc->bk", dc, g_coeffs)
+        g_ph = torch.einsum("bkc,bc->bk", ctx.dc, g_coeffs)
         if g_vertices is not None:
             g_v = g_vertices.reshape(g_vertices.shape[0], -1)
-            g_ph = g_ph + (torch.einsum("bkx,bx->bk", jac, g_v) if jac is not None else torch.einsum("bkc,bc->bk", dc, g_v @ blendshapes.T))
-        return g_ph, None, None
+            g_ph = g_ph + torch.stack([r @ g if torch.is_tensor(r) else r[0] @ (r[1] @ g) for r, g in zip(ctx.rows, g_v)])
+        return g_ph, None
+
+
+def _cell_weights(p: np.ndarray) -> tuple:
+    """One phenotype (6,) -> (its cell's key for :func:`_cell`, the weights (S,) of the cell's terms, their
+    phenotype derivatives (6, S)). The phenotype is clamped to the anchors' range (no slope outside),
+    and a value on an inner anchor lies in the segment below, as in Anny's interpolation."""
+    anchors = _anchors()
+    first, last = np.array([a[0] for a in anchors]), np.array([a[-1] for a in anchors])
+    q = np.clip(p, first, last)
+    seg = tuple(int(np.clip(np.searchsorted(a, v, side="left"), 1, len(a) - 1)) for a, v in zip(anchors, q))
+    cell = _cell(seg)
+    t = (q - cell["lo"]) / cell["width"]  # (6,), 0-1 in the cell
+    sets = cell["sets"]  # (S, 6)
+    factors = np.where(sets, t, 1.0)
+    w = factors.prod(1)
+    dw = np.stack([np.where(sets[:, f], np.prod(np.delete(factors, f, 1), 1), 0.0) for f in range(len(t))])
+    inside = (p >= first) & (p <= last)
+    return seg, w, dw * (inside / cell["width"])[:, None]
+
+
+@functools.lru_cache(maxsize=1)
+def _anchors() -> tuple:
+    """Each phenotype's interpolation anchors (numpy, increasing), in the model's phenotype order."""
+    from meshreg import body
+
+    m = body.anny_model()
+    return tuple(m.anchors[label].numpy().copy() for label in m.phenotype_labels)
+
+
+@functools.lru_cache(maxsize=16)
+def _cell(seg: tuple) -> dict:
+    """The polynomial of Anny's blendshape coefficients in one cell (per phenotype, the index of the
+    anchor ending its segment): the cell's corner ``lo`` (6,) and ``width`` (6,), the
+    subsets ``sets`` (S, 6) of phenotypes with a non-zero term and their terms ``coeffs`` (S, C), from
+    Anny's coefficients at the cell's 64 corners by inclusion-exclusion (exact to rounding)."""
+    from meshreg import body
+
+    m = body.anny_model()
+    anchors = _anchors()
+    lo = np.array([a[s - 1] for a, s in zip(anchors, seg)])
+    width = np.array([a[s] - a[s - 1] for a, s in zip(anchors, seg)])
+    n = len(seg)
+    bits = np.array(list(itertools.product((0, 1), repeat=n)), dtype=bool)  # (64, 6), the first phenotype slowest
+    with torch.no_grad():
+        _, ph, lc, fa = m.get_tensor_inputs(None, torch.from_numpy(lo + bits * width).to(m.dtype), None, None)
+        terms = m._get_phenotype_blendshape_coefficients(ph, lc, fa).numpy().reshape((2,) * n + (-1,))
+    for axis in range(n):  # Moebius transform: the term of S is the alternating sum over its subsets' corners
+        lower, upper = np.split(terms, 2, axis)
+        terms = np.concatenate([lower, upper - lower], axis)
+    terms = terms.reshape(2 ** n, -1)
+    keep = np.abs(terms).max(1) > 1e-14 * np.abs(terms).max()
+    return {"lo": lo, "width": width, "sets": bits[keep], "coeffs": np.ascontiguousarray(terms[keep])}
+
+
+@functools.lru_cache(maxsize=16)
+def _cell_vertices(seg: tuple, key: bytes) -> torch.Tensor:
+    """The rest vertices' terms in one cell of :func:`_cell`, (S, K * 3), the template in the constant
+    term, for the vertex indices packed in ``key`` (as :func:`_subset`). ~50 ms, once a cell."""
+    sub = _subset(key)
+    rows = torch.from_numpy(_cell(seg)["coeffs"]) @ sub["blendshapes"]
+    rows[0] += sub["template"].reshape(-1)  # the empty subset, the constant term
+    return rows
 
 
 class _RestBones(torch.autograd.Function):
