@@ -113,9 +113,9 @@ def test_blend_skinning_is_annys_with_its_gradients(anny, batch, subset):
 
 @pytest.mark.parametrize("batch, subset", [(1, False), (3, False), (2, True)])
 def test_rest_model_is_annys_with_its_gradient(anny, batch, subset):
-    """rest_model (its phenotype Jacobian from finite differences, exact where Anny is multilinear)
-    gives Anny's own rest vertices and bones and autograd's gradient through Anny's operations, also
-    at the ends of the phenotype range, on an anchor, and on a vertex subset."""
+    """rest_model (Anny's coefficients as a polynomial in each anchor cell) gives Anny's own rest
+    vertices and bones and autograd's gradient through Anny's operations, also at the ends of the
+    phenotype range, on an anchor, and on a vertex subset."""
     from meshreg import body
     from meshreg.anny_fit import fit_vertices
     from meshreg.anny_params import rest_model
@@ -139,6 +139,38 @@ def test_rest_model_is_annys_with_its_gradient(anny, batch, subset):
         results.append((out["rest_vertices"].detach(), out["rest_bone_poses"].detach(), g))
     for a, b in zip(results[1], results[0]):
         assert a.shape == b.shape and (a - b).abs().max() < 1e-9 * max(1.0, float(b.abs().max()))
+
+
+def test_rest_model_across_cells_and_outside_the_range(anny):
+    """One batch whose phenotypes lie in different anchor cells, on inner anchors (age 1/3, muscle
+    0.5: the segment below, as Anny's interpolation) and outside the range (clamped, no slope there):
+    Anny's vertices and gradient in float64 and from float32 input, every gradient finite."""
+    from meshreg import body
+    from meshreg.anny_params import _cell, _cell_weights, rest_model
+
+    m = body.anny_model()
+    ph = torch.tensor([[0.2, 0.1, 0.3, 0.7, 0.4, 0.9], [0.8, 0.9, 0.8, 0.2, 0.6, 0.1],
+                       [0.5, 1 / 3, 0.5, 0.5, 0.0, 1.0], [-0.2, 1.3, 0.5, 1.5, -1.0, 0.5]], dtype=torch.float64)
+    assert len({_cell_weights(p)[0] for p in ph.numpy()}) == 4  # four different cells
+    assert all(0 < len(_cell(_cell_weights(p)[0])["sets"]) < 64 for p in ph.numpy())
+    gen = torch.Generator().manual_seed(7)
+    w = torch.randn(4, m.template_vertices.shape[0], 3, generator=gen, dtype=torch.float64)
+    def anny_rest(x):
+        _, p, lc, fa = m.get_tensor_inputs(None, x, None, None)
+        return m.get_rest_model(m._get_phenotype_blendshape_coefficients(p, lc, fa))["rest_vertices"]
+
+    grads = []  # float32 rounds 1/3 up into the next cell: its reference is Anny's at the rounded values
+    ours = lambda x: rest_model(x)["rest_vertices"]
+    for fn, x0 in ((anny_rest, ph), (ours, ph), (anny_rest, ph.float().double()), (ours, ph.float())):
+        x = x0.clone().requires_grad_()
+        v = fn(x)
+        (v * w).sum().backward()
+        assert torch.isfinite(x.grad).all()
+        grads.append((v.detach().double(), x.grad.double()))
+    (v_ref, g_ref), (v_ours, g_ours), (v_ref32, g_ref32), (v_32, g_32) = grads
+    assert (v_ours - v_ref).abs().max() < 1e-12 and (g_ours - g_ref).abs().max() < 1e-9 * g_ref.abs().max()
+    assert (g_ours[3, [0, 1, 3, 4]] == 0).all() and (g_ours[3, [2, 5]] != 0).all()  # clamped, and inside
+    assert (v_32 - v_ref32).abs().max() < 1e-6 and (g_32 - g_ref32).abs().max() < 1e-6 * g_ref32.abs().max()
 
 
 @pytest.mark.parametrize("batch", [1, 3])

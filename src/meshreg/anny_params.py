@@ -210,7 +210,7 @@ def rest_model(phenotype, vertices: np.ndarray | None = None) -> dict:
     """Anny's rest model for phenotypes (B, 6): rest_vertices (B, V, 3), rest_bone_poses (B, J, 4, 4), ...
 
     ``vertices``: indices (K,) of the vertices wanted; rest_vertices is then (B, K, 3), computed
-    on those alone (the blendshapes are most of the rest model's cost), the bones exactly as Anny's.
+    on those alone (the vertices are most of the rest model's cost), the bones exactly as Anny's.
     Differentiable, with the gradients written out: the blendshape coefficients and the vertices from
     :class:`_RestShape` (Anny's coefficients as a polynomial in each cell of its anchor grid), the bones
     from :class:`_RestBones`.
@@ -240,11 +240,12 @@ class _RestShape(torch.autograd.Function):
     phenotype, the segment between two anchors), so there they are a polynomial with one term per
     subset S of the 6 phenotypes: coefficients = sum_S prod_{f in S} t_f A_S, t the position in the
     cell (0-1 per phenotype). :func:`_cell` finds the A_S from Anny's own coefficients at the cell's
-    64 corners; only 31 are non-zero (height, for one, multiplies age alone), so the rest vertices
-    are a product with 31 rows (:func:`_cell_vertices`) instead of Anny's 136 blendshapes, and with
-    the phenotype Jacobian in the same pass (7 rows: the value and 6 derivatives) the rows are read
-    once per evaluation. The product is bound by memory: 0.6 ms here, against 2.4 ms through the
-    blendshapes, and Anny's ~200 small operations for the coefficients (1.2 ms) are gone."""
+    64 corners; only 23-45 are non-zero, depending on the cell (height, for one, multiplies age
+    alone), so the rest vertices are a product with that many rows (:func:`_cell_vertices`) instead
+    of Anny's 136 blendshapes, and with the phenotype Jacobian in the same pass (7 rows: the value and
+    6 derivatives) the rows are read once per evaluation. The product is bound by memory: 0.4 ms with
+    44 rows, against 1.4 ms through the blendshapes, and Anny's ~200 small operations for the
+    coefficients (1.2 ms) are gone."""
 
     @staticmethod
     def forward(ctx, phenotype, key):
@@ -427,9 +428,10 @@ def forward(phenotype, pose, rotation, translation, offsets=None, rest: dict | N
     """Differentiable Anny+D: (B, 6), (B, J, 3), (B, 3), (B, 3), (B, V, 3) or None -> (B, V, 3) metres.
 
     The root's rotation vector in ``pose`` is ignored (the placement is rotation/translation).
-    ``rest``: :func:`rest_model` of ``phenotype`` (and of the same ``vertices``), precomputed (it
-    is 40% of the cost) when the phenotype is held fixed. ``vertices``: indices (K,) to compute
-    alone (offsets (B, K, 3) then); returns (B, K, 3), the same as the full body's rows.
+    ``rest``: :func:`rest_model` of ``phenotype`` (and of the same ``vertices``), precomputed when
+    the phenotype is held fixed (with its gradient it is 2.5 of the body's 5.8 ms). ``vertices``:
+    indices (K,) to compute alone (offsets (B, K, 3) then); returns (B, K, 3), the same as the full
+    body's rows.
     """
     from meshreg import body
 
