@@ -329,10 +329,11 @@ def _cell(seg: tuple) -> dict:
     return {"lo": lo, "width": width, "sets": bits[keep], "coeffs": np.ascontiguousarray(terms[keep])}
 
 
-@functools.lru_cache(maxsize=16)
+@functools.lru_cache(maxsize=8)
 def _cell_vertices(seg: tuple, key: bytes) -> torch.Tensor:
     """The rest vertices' terms in one cell of :func:`_cell`, (S, K * 3), the template in the constant
-    term, for the vertex indices packed in ``key`` (as :func:`_subset`). ~50 ms, once a cell."""
+    term, for the vertex indices packed in ``key`` (as :func:`_subset`). ~15 ms once a cell; at most
+    15 MB each for all 13,718 vertices, 8 kept (a registration visits a few cells)."""
     sub = _subset(key)
     rows = torch.from_numpy(_cell(seg)["coeffs"]) @ sub["blendshapes"]
     rows[0] += sub["template"].reshape(-1)  # the empty subset, the constant term
