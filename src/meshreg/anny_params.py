@@ -326,6 +326,7 @@ def _cell(seg: tuple) -> dict:
         terms = np.concatenate([lower, upper - lower], axis)
     terms = terms.reshape(2 ** n, -1)
     keep = np.abs(terms).max(1) > 1e-14 * np.abs(terms).max()
+    keep[0] = True  # the constant term (the empty subset), which _cell_vertices adds the template to
     return {"lo": lo, "width": width, "sets": bits[keep], "coeffs": np.ascontiguousarray(terms[keep])}
 
 
