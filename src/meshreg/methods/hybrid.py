@@ -13,7 +13,7 @@
    the body about alike (``scan_precondition``) and keeping its curvature pairs from round to round once
    the annealing ends (``scan_keep_curvature``), which brings it much nearer the truth than 12
    rounds matched point to point one way did; on a single-view scan, :func:`one_sidedness`
-   (``SINGLE_VIEW_REFINEMENT``: 12 rounds, preconditioned), only points whose normals agree are
+   (``SINGLE_VIEW_REFINEMENT``: 20 rounds, preconditioned), only points whose normals agree are
    matched, and only the body's vertices the scan's camera could see). On a
    single view bodies are compared by :func:`meshreg.api.view_score` (the seen part of the body), not
    ``fit_score``, which there rewards bringing the unseen side near the seen points.
@@ -87,9 +87,9 @@ HOPELESS_ROUNDS, HOPELESS_RATIO = 1, 2.0  # a move scoring above this times the 
 # (5.79 -> 5.14 mm, median 18.0 -> 12.1 s; with the quick ranking too, as here: "Session 18")
 FULL_SCAN_REFINEMENT = dict(scan_rounds=24, scan_plane_both=True, scan_sigma_start=0.1, scan_reach_start=0.15, scan_precondition=True,
                             scan_keep_curvature=True)  # L-BFGS's curvature kept from round to round (BENCHMARKS "Session 21")
-# single views' refinement: 12 rounds, preconditioned (measured on 24 single views: mean 25.3 -> 22.7 mm, median 20.1 -> 15.6,
-# 18 better / 5 worse, BENCHMARKS "Session 18")
-SINGLE_VIEW_REFINEMENT = dict(scan_precondition=True)
+# single views' refinement: preconditioned (measured on 24 single views: mean 25.3 -> 22.7 mm, median 20.1 -> 15.6,
+# 18 better / 5 worse, BENCHMARKS "Session 18"), 20 rounds instead of 12 (mean 23.4 -> 21.5, 17 better / 4 worse, "Session 22")
+SINGLE_VIEW_REFINEMENT = dict(scan_precondition=True, scan_rounds=20)
 QUICK_REFINEMENT = dict(scan_plane_both=False, scan_sigma_start=0.0, scan_reach_start=0.0)  # the repair's ranking: matched as before (preconditioned too)
 VIEWS = ((0.0,), (180.0,), (180.0, 90.0, 270.0))  # degrees about the vertical, tried in turn while the fit is poor
 
