@@ -185,7 +185,7 @@ class _Problem:
             with torch.no_grad():
                 for k in variables:  # the variables as they stand (the leaves L-BFGS holds are reused)
                     leaves[k].copy_(getattr(self, k).detach() / scale[k] if k in scale else getattr(self, k).detach())
-            state = opt.state[opt._params[0]]
+            state = opt.state[opt.param_groups[0]["params"][0]]  # L-BFGS keeps its state on the first parameter
             if "d" in state:  # a zero last step: the first iteration forms no curvature pair across the change
                 state["d"] = torch.zeros_like(state["d"])
         else:

@@ -281,8 +281,7 @@ def _cell_weights(p: np.ndarray) -> tuple:
     """One phenotype (6,) -> (its cell's key for :func:`_cell`, the weights (S,) of the cell's terms, their
     phenotype derivatives (6, S)). The phenotype is clamped to the anchors' range (no slope outside),
     and a value on an inner anchor lies in the segment below, as in Anny's interpolation."""
-    anchors = _anchors()
-    first, last = np.array([a[0] for a in anchors]), np.array([a[-1] for a in anchors])
+    anchors, first, last = _anchors()
     q = np.clip(p, first, last)
     seg = tuple(int(np.clip(np.searchsorted(a, v, side="left"), 1, len(a) - 1)) for a, v in zip(anchors, q))
     cell = _cell(seg)
@@ -297,11 +296,13 @@ def _cell_weights(p: np.ndarray) -> tuple:
 
 @functools.lru_cache(maxsize=1)
 def _anchors() -> tuple:
-    """Each phenotype's interpolation anchors (numpy, increasing), in the model's phenotype order."""
+    """Each phenotype's interpolation anchors (numpy, increasing), in the model's phenotype order,
+    and their range: (anchors, first (6,), last (6,))."""
     from meshreg import body
 
     m = body.anny_model()
-    return tuple(m.anchors[label].numpy().copy() for label in m.phenotype_labels)
+    anchors = tuple(m.anchors[label].numpy().copy() for label in m.phenotype_labels)
+    return anchors, np.array([a[0] for a in anchors]), np.array([a[-1] for a in anchors])
 
 
 @functools.lru_cache(maxsize=16)
@@ -313,7 +314,7 @@ def _cell(seg: tuple) -> dict:
     from meshreg import body
 
     m = body.anny_model()
-    anchors = _anchors()
+    anchors = _anchors()[0]
     lo = np.array([a[s - 1] for a, s in zip(anchors, seg)])
     width = np.array([a[s] - a[s - 1] for a, s in zip(anchors, seg)])
     n = len(seg)
