@@ -470,3 +470,46 @@ def test_normal_compatible_matching_matches_brute_force(rng):
             assert idx[i] == ok[0] and np.isclose(dist[i], d[ok[0]])
         else:
             assert np.isinf(dist[i])
+
+
+def test_a_bone_the_scan_misses_relaxes_toward_rest(anny):
+    """Scan refinement (``scan_unseen_rest``): a forearm and hand cut from the scan, started bent 70
+    degrees, straighten toward rest, while the bones the scan sees stay fitted; without the pull the
+    forearm stays bent (nothing in the scan moves it). ``_Support`` counts the matched share."""
+    import dataclasses
+
+    from meshreg import body
+    from meshreg.anny_fit import FitOptions, _Support, fit_vertices, refine_to_scan
+    from meshreg.anny_params import AnnyParams
+    from meshreg.methods.hybrid import descendants
+    from meshreg.skinning import body_weights
+
+    labels = body.bone_labels()
+    elbow = labels.index("lowerarm01.L")
+    truth = AnnyParams.neutral()
+    from scipy.spatial import cKDTree
+
+    v = truth.vertices(canonical=True)
+    fore = body_weights()[:, descendants("lowerarm01.L")].sum(1) > 0.05  # the forearm and the hand
+    cut = cKDTree(v[fore]).query(v)[0] < 0.06  # ... and what lies within 6 cm of them (the elbow's surroundings)
+    points = v[~cut]
+    start = dataclasses.replace(truth, pose=truth.pose.copy())
+    start.pose[elbow] = np.deg2rad([-70.0, 0.0, 0.0])  # within its limits (flexion about -x)
+    opts = FitOptions(scan_rounds=3, vertex_subset=3000, scan_unseen_rest=1e-3)
+    pulled = refine_to_scan(start, points, opts=opts)
+    free = refine_to_scan(start, points, opts=dataclasses.replace(opts, scan_unseen_rest=0.0))
+    bend = lambda p: float(np.degrees(np.linalg.norm(p.pose[elbow])))
+    assert bend(pulled) < 35.0 and bend(free) > 60.0, (bend(pulled), bend(free))  # measured 0.2 and 70.0
+    seen = ~cut
+    err = lambda p: np.linalg.norm(p.vertices(canonical=True)[seen] - points, axis=1).mean() * 1000
+    assert err(pulled) < 5.0, err(pulled)
+
+    sub = fit_vertices(3000)
+    full, part = _Support(None), _Support(sub)
+    n = len(cut)
+    assert np.all(full.unseen(np.ones(n, bool)) == 0) and part.unseen(np.ones(len(sub), bool)).max() == 0
+    none = full.unseen(np.zeros(n, bool))
+    assert none[0] == 0 and np.all(none[1:][full.mass[1:] > 0] == 1)
+    u = full.unseen(~cut)  # the forearm's bones see nothing; the spine sees nearly all of itself
+    assert u[elbow] == 1 and u[labels.index("spine01")] == 0
+    assert np.allclose(part.unseen(~cut[sub])[[elbow, labels.index("spine01")]], [1, 0])

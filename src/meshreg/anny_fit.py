@@ -59,6 +59,7 @@ class FitOptions:
     scan_anneal: float = 0.8
     scan_precondition: bool = False  # scan refinement: L-BFGS on variables scaled by _Problem.scales (the hybrid: on)
     scan_keep_curvature: bool = False  # scan refinement: L-BFGS keeps its curvature pairs from round to round (the hybrid: full scans)
+    scan_unseen_rest: float = 0.0  # scan refinement: pull toward rest (per rad^2) of the bones whose vertices the scan barely matches
 
     def as_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
@@ -514,6 +515,12 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     the 24 full scans of ``case_set.py``, the first refinement, 24 rounds: body V2V median 7.79 -> 6.41 mm,
     better on 16, worse on 5, all bodies 20-460 mm off; on 24 single views the hybrid got worse, median
     15.6 -> 18.5 mm, so it is off there; BENCHMARKS "Session 21").
+    With ``opts.scan_unseen_rest`` a bone the scan barely matches (under ``UNSEEN_SUPPORT`` of the skinning
+    mass of it and the bones below it on matched vertices, :class:`_Support`) is pulled toward rest, in the
+    rounds where the body leaves at most ``UNEXPLAINED_SHARE`` of the scan's points farther than
+    ``SCAN_REACH`` (otherwise an unmatched limb is more likely fitted off its points than missing from
+    the scan): a hand or forearm cut off by the scanner's volume has nothing else to hold it, and LVD's
+    guess there is often far off (measured on 14 full scans cut at one side, BENCHMARKS "Session 23").
     ``stop``: (round index, AnnyParams) -> bool, asked after each round but the last; True ends the
     refinement there (``info["scan_refinement"]`` then has fewer rounds).
     """
@@ -541,6 +548,8 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     faces = body_faces()
     body_n = None  # (V, 3) the body's vertex normals this round (scan_plane_both)
     scales = prob.scales() if opts.scan_precondition else None  # once: the lever arms barely change (measured as good as every round)
+    support = _Support(sub) if opts.scan_unseen_rest > 0 else None
+    unseen = None  # (J, 1) this round's weight of the pull toward rest, per bone
     last_objective = None
     for r in range(opts.scan_rounds):
         deadline.check("the Anny fit (scan refinement)")
@@ -569,6 +578,9 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
             if opts.scan_plane_both:
                 full_v = v if sub is None else prob.params().vertices(canonical=True)
                 body_n = torch.as_tensor(geometry.vertex_normals(full_v, faces)[slice(None) if sub is None else sub])
+        far = float(np.mean(~(d_v < SCAN_REACH)))  # the share of the scan's points the body leaves unexplained
+        if support is not None:  # only while the body explains the whole scan: a limb fitted off its points is not missing
+            unseen = torch.as_tensor(support.unseen(ok))[:, None] if far <= UNEXPLAINED_SHARE else None
         seen = torch.as_tensor(np.flatnonzero(np.isfinite(d_v)))
         nv, npt = torch.as_tensor(near_v[seen.numpy()]), torch.as_tensor(near_p[ok])
         ok_t = torch.as_tensor(np.flatnonzero(ok))
@@ -589,13 +601,17 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
                 diff = body[ok_t] - p_t[npt]
                 r2 = diff.square().sum(-1) if n_t is None else _plane_r2(diff, n_t[npt])
                 e = e + _robust(r2, sig).mean()
+            if unseen is not None:  # the scan says nothing of these bones: toward rest
+                e = e + opts.scan_unseen_rest * (unseen * prob.pose.square()).sum()
             if corr is not None and cw > 0:
                 e = e + cw * (corr[1] * _robust((body - corr[0]).square().sum(-1), sig)).sum() / corr[1].sum().clamp_min(1e-9)
             return e
 
         variables = ["u", "rot", "trans", "pose"] if r % opts.scan_shape_every == 0 else ["rot", "trans", "pose"]
         val = prob.run(loss, variables, everything, opts.scan_iters, scales=scales, keep=opts.scan_keep_curvature)
-        history.append({"round": r, "loss": val, "matched_vertices": int(ok.sum())})
+        history.append({"round": r, "loss": val, "matched_vertices": int(ok.sum()), "unexplained_points": round(far, 4)})
+        if unseen is not None:
+            history[-1]["relaxed_bones"] = int((unseen > 0).sum())
         if stop is not None and r + 1 < opts.scan_rounds and stop(r, prob.params()):
             break
     out = prob.params()
@@ -603,6 +619,33 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     return out
 
 
+class _Support:
+    """How much of each bone the scan matches: the share of the skinning mass of the bone and every bone
+    below it (:func:`_down_pairs`) on the body vertices matched this round, over the vertices the
+    losses see (``sub`` (K,) indices, None: all)."""
+
+    def __init__(self, sub):
+        vi, self.bi, self.w = _down_pairs()
+        self.n_bones = int(self.bi.max()) + 1
+        if sub is not None:  # pairs of the subset's vertices, indexed in the subset
+            pos = np.full(int(vi.max()) + 1, -1)
+            pos[sub] = np.arange(len(sub))
+            keep = pos[vi] >= 0
+            vi, self.bi, self.w = pos[vi[keep]], self.bi[keep], self.w[keep]
+        self.vi = vi
+        self.mass = np.bincount(self.bi, self.w, minlength=self.n_bones)
+
+    def unseen(self, matched: np.ndarray) -> np.ndarray:
+        """(J,) in [0, 1]: 1 - support / UNSEEN_SUPPORT, clipped (0 for the root), from matched (K,) bool."""
+        got = np.bincount(self.bi, self.w * matched[self.vi], minlength=self.n_bones)
+        share = np.divide(got, self.mass, out=np.ones(self.n_bones), where=self.mass > 0)
+        out = np.clip(1.0 - share / UNSEEN_SUPPORT, 0.0, 1.0)
+        out[0] = 0.0
+        return out
+
+
+UNEXPLAINED_SHARE = 0.02  # ... and only in rounds where at most this share of the scan's points is farther than SCAN_REACH from the body
+UNSEEN_SUPPORT = 0.05  # a bone (with those below it) whose matched share of skinning mass is under this is pulled toward rest
 SCAN_REACH = 0.05  # metres: body vertices farther than this from the scan are not matched to it (after any scan_reach_start)
 VIEW_PIXEL = 0.015  # metres: the cell of the single-view visibility test (Anny's vertices are 1-2 cm apart)
 

@@ -11,7 +11,8 @@
    (ICP rounds on the parametric body; on a full scan ``FULL_SCAN_REFINEMENT``: 24 rounds, point to
    plane both ways, the robust scale and reach annealed, L-BFGS on variables scaled so that each moves
    the body about alike (``scan_precondition``) and keeping its curvature pairs from round to round once
-   the annealing ends (``scan_keep_curvature``), which brings it much nearer the truth than 12
+   the annealing ends (``scan_keep_curvature``), a bone the scan misses relaxing toward rest
+   (``scan_unseen_rest``: a hand cut off by the scanner's volume), which brings it much nearer the truth than 12
    rounds matched point to point one way did; on a single-view scan, :func:`one_sidedness`
    (``SINGLE_VIEW_REFINEMENT``: 20 rounds, preconditioned), only points whose normals agree are
    matched, and only the body's vertices the scan's camera could see). On a
@@ -86,7 +87,8 @@ HOPELESS_ROUNDS, HOPELESS_RATIO = 1, 2.0  # a move scoring above this times the 
 # reach annealed from 10 / 15 cm (measured on 24 full scans: median 6.46 -> 5.79 mm, BENCHMARKS "Session 17"), preconditioned
 # (5.79 -> 5.14 mm, median 18.0 -> 12.1 s; with the quick ranking too, as here: "Session 18")
 FULL_SCAN_REFINEMENT = dict(scan_rounds=24, scan_plane_both=True, scan_sigma_start=0.1, scan_reach_start=0.15, scan_precondition=True,
-                            scan_keep_curvature=True)  # L-BFGS's curvature kept from round to round (BENCHMARKS "Session 21")
+                            scan_keep_curvature=True,  # L-BFGS's curvature kept from round to round (BENCHMARKS "Session 21")
+                            scan_unseen_rest=1e-3)  # a bone the scan misses (a hand cut off) relaxes toward rest ("Session 23")
 # single views' refinement: preconditioned (measured on 24 single views: mean 25.3 -> 22.7 mm, median 20.1 -> 15.6,
 # 18 better / 5 worse, BENCHMARKS "Session 18"), 20 rounds instead of 12 (mean 23.4 -> 21.5, 17 better / 4 worse, "Session 22")
 SINGLE_VIEW_REFINEMENT = dict(scan_precondition=True, scan_rounds=20)
