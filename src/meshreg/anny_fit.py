@@ -626,9 +626,9 @@ class _Support:
 
     def __init__(self, sub):
         vi, self.bi, self.w = _down_pairs()
-        self.n_bones = int(self.bi.max()) + 1
+        n_vertices, self.n_bones = _bone_weights().shape  # every bone, also one no vertex follows
         if sub is not None:  # pairs of the subset's vertices, indexed in the subset
-            pos = np.full(int(vi.max()) + 1, -1)
+            pos = np.full(n_vertices, -1)
             pos[sub] = np.arange(len(sub))
             keep = pos[vi] >= 0
             vi, self.bi, self.w = pos[vi[keep]], self.bi[keep], self.w[keep]
