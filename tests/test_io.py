@@ -48,6 +48,15 @@ def test_point_round_trip(tmp_path, ext, with_normals, rng):
         assert s.normals is None
 
 
+@pytest.mark.parametrize("ext,delim", [(".csv", ","), (".xyz", " ")])
+def test_text_with_a_header_row(tmp_path, ext, delim, rng):
+    """A header line naming the columns (after comments or blank lines) is skipped, not an error."""
+    pts = rng.normal(size=(300, 3))
+    body = "\n".join(delim.join(f"{c:.6f}" for c in row) for row in pts)
+    p = _write(tmp_path, f"h{ext}", f"# exported\n\n{delim.join('xyz')}\n{body}\n")
+    np.testing.assert_allclose(load_scan(p).points, pts, atol=1e-6)
+
+
 def _write(tmp_path, name, content):
     p = tmp_path / name
     p.write_bytes(content if isinstance(content, bytes) else content.encode())
@@ -67,6 +76,7 @@ BAD = {
     "collinear.xyz": "\n".join(f"{i} {2*i} {3*i}" for i in range(300)),
     "identical.xyz": "\n".join(["1 1 1"] * 300),
     "words.xyz": "a b c\nd e f\n",
+    "truncated_ascii.ply": "ply\nformat ascii 1.0\nelement vertex 100\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 1 1\n",
     "badfaces.obj": "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n",
     "wrongshape.npy": None,
 }

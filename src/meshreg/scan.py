@@ -107,6 +107,8 @@ def load_scan(path: str | os.PathLike) -> Scan:
         raise
     except Exception as exc:  # a loader's own error: report it in one line
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        if isinstance(exc, (AttributeError, KeyError, IndexError, TypeError)):  # the loader tripped over the file's contents
+            msg = f"malformed or truncated: {msg}"
         raise MeshregError(f"{path}: could not read as {ext[1:].upper()} ({msg[:200]})") from None
     return Scan(points=points, normals=normals, faces=faces, path=str(path))
 
@@ -147,13 +149,29 @@ def _read_text(path: Path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         delim = "," if path.suffix.lower() == ".csv" else None
-        arr = np.loadtxt(path, delimiter=delim, comments=("#", "//"), ndmin=2)
+        arr = np.loadtxt(path, delimiter=delim, comments=("#", "//"), ndmin=2, skiprows=_header_rows(path, delim))
     if arr.shape[1] > 6:
         arr = arr[:, :6]
     elif arr.shape[1] in (4, 5):
         arr = arr[:, :3]
     points, normals = _split_columns(arr, path)
     return points, normals, None
+
+
+def _header_rows(path: Path, delim: str | None) -> int:
+    """1 if the first line that is not blank or a comment names columns ("x,y,z"), else 0 (lines
+    before it are skipped by ``np.loadtxt`` anyway)."""
+    with open(path, errors="replace") as f:
+        for n, line in enumerate(f):
+            text = line.split("#")[0].split("//")[0].strip()
+            if not text:
+                continue
+            try:
+                [float(v) for v in text.split(delim) if v.strip()]
+            except ValueError:
+                return n + 1
+            return 0
+    return 0
 
 
 def _read_trimesh(path: Path, ext: str):
