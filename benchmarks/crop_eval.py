@@ -1,14 +1,18 @@
 """Full scans with a part cut off (a hand or forearm outside the scanner's volume, feet cut at the
 ankles): the hybrid's V2V over all vertices and over those in the cut region.
 
-    .venv/bin/python benchmarks/crop_eval.py [--set dev|heldout] [--unseen-rest W] [--json OUT]
+    .venv/bin/python benchmarks/crop_eval.py [--set dev|heldout|fresh|legs] [--unseen-rest W] [--border on|off]
+        [--seeds S1,S2] [--json OUT]
 
 Each case is a synthetic full scan (40k points, 3 mm noise, any facing) whose points beyond a
 percentile of one axis (x, y horizontal; z up) are removed; the truth's vertices beyond the same plane
 are "the cut region". ``dev``: 6 everyday poses cut along +x (the set ``scan_unseen_rest`` was chosen
 on, session 23); ``heldout``: 8 others (seeds 9100+: both signs of x and y, wide poses, the rest pose,
-the feet cut), run once the setting was chosen. ``--unseen-rest W`` overrides the full scans'
-``scan_unseen_rest`` (0: session 22's behaviour).
+the feet cut), run once the setting was chosen; ``fresh``: 8 more (seeds 9200+, the top of the head cut
+too), first run in session 24 after ``scan_drop_border`` was chosen on the other two; ``legs``: session
+15's scans cut below the knees (the bottom 15% and 28%, everyday poses, seeds 7100-7102). ``--unseen-rest W``
+and ``--border`` override the full scans' ``scan_unseen_rest`` (0: session 22's behaviour) and
+``scan_drop_border`` (off: session 23's).
 """
 from __future__ import annotations
 
@@ -30,6 +34,9 @@ SETS = {
             (9042, 0.35, 0, 1, 92), (9052, 0.35, 0, 1, 93)],
     "heldout": [(9100, 0.35, 0, -1, 7), (9101, 0.35, 1, 1, 93), (9102, 0.35, 1, -1, 6), (9103, 0.8, 0, 1, 94),
                 (9104, 0.8, 1, -1, 7), (9105, 0.35, 2, -1, 4), (9106, 0.8, 2, -1, 4), (9107, 0.0, 0, 1, 95)],
+    "fresh": [(9200, 0.35, 0, 1, 94), (9201, 0.35, 1, -1, 6), (9202, 0.6, 0, -1, 5), (9203, 0.6, 1, 1, 95),
+              (9204, 0.0, 1, 1, 96), (9205, 0.35, 2, 1, 97), (9206, 0.35, 0, 1, 90), (9207, 0.8, 0, -1, 6)],
+    "legs": [(s, 0.35, 2, -1, q) for q in (15, 28) for s in (7100, 7101, 7102)],
 }
 
 
@@ -47,12 +54,19 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--set", default="dev", choices=sorted(SETS))
     ap.add_argument("--unseen-rest", type=float)
+    ap.add_argument("--border", choices=("on", "off"), help="scan_drop_border of the full scans' refinement")
+    ap.add_argument("--seeds", help="comma-separated: only these cases of the set")
     ap.add_argument("--json")
     args = ap.parse_args()
     if args.unseen_rest is not None:
         hybrid.FULL_SCAN_REFINEMENT = dict(hybrid.FULL_SCAN_REFINEMENT, scan_unseen_rest=args.unseen_rest)
+    if args.border is not None:
+        hybrid.FULL_SCAN_REFINEMENT = dict(hybrid.FULL_SCAN_REFINEMENT, scan_drop_border=args.border == "on")
+    only = None if not args.seeds else {int(s) for s in args.seeds.split(",")}
     rows = []
     for seed, wideness, axis, sign, q in SETS[args.set]:
+        if only is not None and seed not in only:
+            continue
         case, hole = crop_case(seed, wideness, axis, sign, q)
         t = time.perf_counter()
         reg = register(case.scan)
@@ -69,6 +83,7 @@ def main():
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"set": args.set, "unseen_rest": hybrid.FULL_SCAN_REFINEMENT.get("scan_unseen_rest", 0.0),
+                       "drop_border": hybrid.FULL_SCAN_REFINEMENT.get("scan_drop_border", False),
                        "summary": summary, "rows": rows}, f, indent=1)
 
 

@@ -513,3 +513,41 @@ def test_a_bone_the_scan_misses_relaxes_toward_rest(anny):
     u = full.unseen(~cut)  # the forearm's bones see nothing; the spine sees nearly all of itself
     assert u[elbow] == 1 and u[labels.index("spine01")] == 0
     assert np.allclose(part.unseen(~cut[sub])[[elbow, labels.index("spine01")]], [1, 0])
+
+
+def test_a_limb_beyond_the_scans_border_is_not_pulled_onto_its_rim(anny):
+    """Scan refinement (``scan_drop_border``): the scan cut across the left forearm, the body started at
+    the truth. Without the rule the vertices beyond the cut are matched to the cut's rim and drag the
+    hand back toward it; with it only the vertices within ``BORDER_MARGIN`` of the rim stay matched, and
+    the hand stays where it was. ``border_outward`` points out of the surface at a border."""
+    import dataclasses
+
+    from meshreg import body, geometry
+    from meshreg.anny_fit import FitOptions, refine_to_scan
+    from meshreg.anny_params import AnnyParams
+
+    truth = AnnyParams.neutral()
+    v = truth.vertices(canonical=True)
+    f = body.faces()
+    pts, fid, _ = geometry.sample_surface(v, f, 30_000, np.random.default_rng(0))
+    normals = geometry.face_normals(v, f)[fid]
+    hand = body.vertex_parts() == body.PART_NAMES.index("hands")
+    left = v[:, 0] > 0
+    wrist_x = v[hand & left, 0].min()
+    cut_x = wrist_x - 0.08  # 8 cm of the forearm and the whole left hand are beyond the cut
+    keep = pts[:, 0] < cut_x
+    pts, normals = pts[keep], normals[keep]
+    border = geometry.border_points(pts, normals)
+    rim = np.flatnonzero(border & (pts[:, 0] > cut_x - 0.02))
+    assert len(rim) > 10
+    out = geometry.border_outward(pts, normals, rim)
+    assert np.median(out[:, 0]) > 0.8  # out of the surface at the cut: along +x
+
+    from meshreg.methods.hybrid import FULL_SCAN_REFINEMENT
+
+    full = {**FULL_SCAN_REFINEMENT, "scan_rounds": 6, "scan_unseen_rest": 0.0, "scan_drop_border": True}
+    opts = FitOptions(vertex_subset=3000, **full)  # the full scans' refinement, shorter
+    kept = refine_to_scan(truth, pts, opts=opts, normals=normals, border=border)
+    pulled = refine_to_scan(truth, pts, opts=dataclasses.replace(opts, scan_drop_border=False), normals=normals, border=border)
+    err = lambda p: np.linalg.norm(p.vertices(canonical=True)[hand & left] - v[hand & left], axis=1).mean() * 1000
+    assert err(kept) < 15.0 and err(pulled) > 2.5 * err(kept), (err(kept), err(pulled))  # measured 10.9 and 40.7

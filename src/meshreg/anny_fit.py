@@ -60,6 +60,7 @@ class FitOptions:
     scan_precondition: bool = False  # scan refinement: L-BFGS on variables scaled by _Problem.scales (the hybrid: on)
     scan_keep_curvature: bool = False  # scan refinement: L-BFGS keeps its curvature pairs from round to round (the hybrid: full scans)
     scan_unseen_rest: float = 0.0  # scan refinement: pull toward rest (per rad^2) of the bones whose vertices the scan barely matches
+    scan_drop_border: bool = False  # scan refinement: a body vertex beyond the scan's border (a cut, a hole's rim) is not matched to it
 
     def as_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
@@ -483,7 +484,8 @@ def fit_joints(params: AnnyParams, target: np.ndarray, opts: FitOptions | None =
 
 def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.ndarray | None = None,
                    weights: np.ndarray | None = None, opts: FitOptions | None = None,
-                   deadline: Deadline | None = None, normals: np.ndarray | None = None, stop=None) -> AnnyParams:
+                   deadline: Deadline | None = None, normals: np.ndarray | None = None, stop=None,
+                   border: np.ndarray | None = None) -> AnnyParams:
     """ICP rounds of the parametric body on scan points (N, 3), canonical metres.
 
     Each round matches scan points to their nearest body vertices (point to point) and body
@@ -521,6 +523,13 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     ``SCAN_REACH`` (otherwise an unmatched limb is more likely fitted off its points than missing from
     the scan): a hand or forearm cut off by the scanner's volume has nothing else to hold it, and LVD's
     guess there is often far off (measured on 14 full scans cut at one side, BENCHMARKS "Session 23").
+    With ``opts.scan_drop_border`` and the scan's ``border`` (N,) bool (:func:`meshreg.geometry.border_points`)
+    a body vertex whose nearest scan point is on the border and lies more than ``BORDER_MARGIN`` beyond
+    it (along the surface's outward direction there, :func:`meshreg.geometry.border_outward`) is not
+    matched: a forearm through a cut of the scan's volume was dragged back onto the cut's rim, the arm
+    folding onto its own seen part (measured on 16 full scans cut at one side and 71 uncut ones,
+    BENCHMARKS "Session 24"; dropping every match to a border point instead made booth scans, whose
+    soles are missing, worse).
     ``stop``: (round index, AnnyParams) -> bool, asked after each round but the last; True ends the
     refinement there (``info["scan_refinement"]`` then has fewer rounds).
     """
@@ -537,6 +546,12 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     p_t = torch.as_tensor(pts)
     n_t = None if normals is None else torch.as_tensor(normals[pick])
     tree = cKDTree(pts)
+    rim = None  # (scan index into pts, outward direction) of the border points among them
+    if border is not None and opts.scan_drop_border and normals is not None and border[pick].any():
+        at = pick[border[pick]]
+        rim = (np.flatnonzero(border[pick]), geometry.border_outward(points, normals, at))
+        on_rim = np.full(len(pts), -1)
+        on_rim[rim[0]] = np.arange(len(rim[0]))
     match_normals = n_t is not None and opts.scan_normal_match
     camera = geometry.camera_of(normals[pick]) if match_normals else None
     everything = np.arange(1, prob.pose.shape[0])
@@ -578,6 +593,11 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
             if opts.scan_plane_both:
                 full_v = v if sub is None else prob.params().vertices(canonical=True)
                 body_n = torch.as_tensor(geometry.vertex_normals(full_v, faces)[slice(None) if sub is None else sub])
+        if rim is not None:  # a vertex beyond a cut's or a hole's rim: the scan does not say where it is
+            j = on_rim[near_p]
+            at = np.flatnonzero(j >= 0)
+            beyond = np.einsum("nd,nd->n", v[at] - pts[near_p[at]], rim[1][j[at]]) > BORDER_MARGIN
+            ok[at[beyond]] = False
         far = float(np.mean(~(d_v < SCAN_REACH)))  # the share of the scan's points the body leaves unexplained
         if support is not None:  # only while the body explains the whole scan: a limb fitted off its points is not missing
             unseen = torch.as_tensor(support.unseen(ok))[:, None] if far <= UNEXPLAINED_SHARE else None
@@ -644,6 +664,7 @@ class _Support:
         return out
 
 
+BORDER_MARGIN = 0.02  # metres: a body vertex this far beyond the scan's border point nearest it is not matched to it (scan_drop_border)
 UNEXPLAINED_SHARE = 0.02  # ... and only in rounds where at most this share of the scan's points is farther than SCAN_REACH from the body
 UNSEEN_SUPPORT = 0.05  # a bone (with those below it) whose matched share of skinning mass is under this is pulled toward rest
 SCAN_REACH = 0.05  # metres: body vertices farther than this from the scan are not matched to it (after any scan_reach_start)

@@ -154,6 +154,17 @@ def border_points(points: np.ndarray, normals: np.ndarray, k: int = 30, threshol
     return np.linalg.norm(off, axis=1) / scale > threshold
 
 
+def border_outward(points: np.ndarray, normals: np.ndarray, at: np.ndarray, k: int = 30) -> np.ndarray:
+    """(M, 3) unit vectors in the tangent plane at the points ``at`` (M,) indices, pointing away from
+    their neighbours: out of the surface at a border point (:func:`border_points`)."""
+    tree = cKDTree(points)
+    _, nbr = tree.query(points[at], k=min(k, len(points)), workers=-1)
+    off = points[at] - points[nbr].mean(axis=1)
+    n = normals[at]
+    off -= np.einsum("nd,nd->n", off, n)[:, None] * n
+    return _normalise(off)
+
+
 def uniform_laplacian(n_vertices: int, faces: np.ndarray):
     """(V, V) sparse graph Laplacian I - D^-1 A over the mesh edges (isolated vertices: zero rows)."""
     import scipy.sparse as sp

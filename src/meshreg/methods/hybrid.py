@@ -12,13 +12,16 @@
    plane both ways, the robust scale and reach annealed, L-BFGS on variables scaled so that each moves
    the body about alike (``scan_precondition``) and keeping its curvature pairs from round to round once
    the annealing ends (``scan_keep_curvature``), a bone the scan misses relaxing toward rest
-   (``scan_unseen_rest``: a hand cut off by the scanner's volume), which brings it much nearer the truth than 12
+   (``scan_unseen_rest``: a hand cut off by the scanner's volume) and a body vertex beyond the scan's
+   border not matched to its rim (``scan_drop_border``: a forearm through the cut is not dragged back
+   onto it, folding the arm), which brings it much nearer the truth than 12
    rounds matched point to point one way did; on a single-view scan, :func:`one_sidedness`
    (``SINGLE_VIEW_REFINEMENT``: 20 rounds, preconditioned), only points whose normals agree are
    matched, and only the body's vertices the scan's camera could see). On a
    single view bodies are compared by :func:`meshreg.api.view_score` (the seen part of the body), not
    ``fit_score``, which there rewards bringing the unseen side near the seen points.
-4. On every full scan the legs, and the arms, are tried swapped left for right (``SWAPS``: refined
+4. On every full scan the body is tried facing the other way (``FLIP``, see below), and the legs, and the
+   arms, swapped left for right (``SWAPS``: refined
    this far, a body with crossed legs explains the scan almost as well as the truth: ``fit_score`` 8.9
    against 5.4 mm on a held-out scan, under every threshold); where a swap is kept, a lower leg,
    forearm or whole arm put back at rest is tried next (``RESETS``: uncrossed, a knee is often bent the wrong way). If the refined body still explains a full
@@ -88,7 +91,8 @@ HOPELESS_ROUNDS, HOPELESS_RATIO = 1, 2.0  # a move scoring above this times the 
 # (5.79 -> 5.14 mm, median 18.0 -> 12.1 s; with the quick ranking too, as here: "Session 18")
 FULL_SCAN_REFINEMENT = dict(scan_rounds=24, scan_plane_both=True, scan_sigma_start=0.1, scan_reach_start=0.15, scan_precondition=True,
                             scan_keep_curvature=True,  # L-BFGS's curvature kept from round to round (BENCHMARKS "Session 21")
-                            scan_unseen_rest=1e-3)  # a bone the scan misses (a hand cut off) relaxes toward rest ("Session 23")
+                            scan_unseen_rest=1e-3,  # a bone the scan misses (a hand cut off) relaxes toward rest ("Session 23")
+                            scan_drop_border=True)  # a vertex beyond the scan's border is not matched to its rim ("Session 24")
 # single views' refinement: preconditioned (measured on 24 single views: mean 25.3 -> 22.7 mm, median 20.1 -> 15.6,
 # 18 better / 5 worse, BENCHMARKS "Session 18"), 20 rounds instead of 12 (mean 23.4 -> 21.5, 17 better / 4 worse, "Session 22")
 SINGLE_VIEW_REFINEMENT = dict(scan_precondition=True, scan_rounds=20)
@@ -226,14 +230,14 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
                     continue
                 deadline.check("the limb repair")
                 moved = anny_fit.refine_to_scan(limb_move(params, name, quick, deadline), target.points, None, None,
-                                                quick, deadline, target.normals, stop=hopeless)
+                                                quick, deadline, target.normals, stop=hopeless, border=target.border)
                 if len(moved.info["scan_refinement"]) < quick.scan_rounds:  # dropped as hopeless
                     continue
                 s = judge(moved.vertices(canonical=True))
                 if best is None or s < best[0]:
                     best = (s, moved, name)
             if best is not None and best[0] < (slack if k == 0 else 1.0) * score:  # (nearly) better refined quickly: refine it fully
-                full = anny_fit.refine_to_scan(best[1], target.points, None, None, opts, deadline, target.normals)
+                full = anny_fit.refine_to_scan(best[1], target.points, None, None, opts, deadline, target.normals, border=target.border)
                 s = judge(full.vertices(canonical=True))
                 if s < (1.0 - min_gain) * score:
                     params, score = full, s
@@ -246,11 +250,17 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
 
 
 def check_swaps(params, score: float, target, opts, deadline, judge, head: bool):
-    """The repair of a full scan's body under ``REPAIR_SCORE``: the swaps (``SWAPS``), then, with
+    """The repair of a full scan's body under ``REPAIR_SCORE``: the facing flipped (``FLIP``, refined fully
+    when quick-ranked within ``REPAIR_SLACK`` of the body and kept by ``REPAIR_MIN_GAIN``, as in the repair:
+    a body fitted front-to-back can explain a scan as well as 14.2 mm, against 10.6 flipped; measured on a
+    cut scan, 198.8 -> 52.1 mm V2V, BENCHMARKS "Session 24"), then the swaps (``SWAPS``) and, with
     ``head``, the head stage, one pass; where a swap is kept, the resets next (``RESETS``: uncrossed, a
     knee is often bent the wrong way; measured on held-out wide 5020, its body at 14.99 mm just under
     the threshold: 20.9 -> 1.6 mm V2V, BENCHMARKS "Session 18"). Returns (params, score, moves kept)."""
-    params, score, kept = repair_limbs(params, score, target, opts, deadline, (SWAPS, HEAD_STAGE) if head else (SWAPS,), 1, judge)
+    params, score, kept = repair_limbs(params, score, target, opts, deadline, ((FLIP,),), 1, judge, slack=REPAIR_SLACK,
+                                       min_gain=REPAIR_MIN_GAIN)
+    params, score, more = repair_limbs(params, score, target, opts, deadline, (SWAPS, HEAD_STAGE) if head else (SWAPS,), 1, judge)
+    kept = kept + more
     if any(m in SWAPS for m in kept):
         params, score, more = repair_limbs(params, score, target, opts, deadline, (RESETS,), 1, judge)
         kept = kept + more
@@ -349,7 +359,7 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
         if fits[best][4] is None:  # refine the best on the scan's surface
             t = time.perf_counter()
             _, params, v, conf, _ = fits[best]
-            params = anny_fit.refine_to_scan(params, target.points, v, conf, fo, deadline, target.normals)
+            params = anny_fit.refine_to_scan(params, target.points, v, conf, fo, deadline, target.normals, border=target.border)
             body_v = params.vertices(canonical=True)
             fits[best][4] = (judge(body_v), params, body_v)
             rough["body"] = fits[best][4][0] if not partial else fit_score(body_v, target.points)
