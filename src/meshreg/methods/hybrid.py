@@ -230,14 +230,14 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
                     continue
                 deadline.check("the limb repair")
                 moved = anny_fit.refine_to_scan(limb_move(params, name, quick, deadline), target.points, None, None,
-                                                quick, deadline, target.normals, stop=hopeless, border=target.border)
+                                                quick, deadline, target.normals, stop=hopeless, border=getattr(target, "border", None))
                 if len(moved.info["scan_refinement"]) < quick.scan_rounds:  # dropped as hopeless
                     continue
                 s = judge(moved.vertices(canonical=True))
                 if best is None or s < best[0]:
                     best = (s, moved, name)
             if best is not None and best[0] < (slack if k == 0 else 1.0) * score:  # (nearly) better refined quickly: refine it fully
-                full = anny_fit.refine_to_scan(best[1], target.points, None, None, opts, deadline, target.normals, border=target.border)
+                full = anny_fit.refine_to_scan(best[1], target.points, None, None, opts, deadline, target.normals, border=getattr(target, "border", None))
                 s = judge(full.vertices(canonical=True))
                 if s < (1.0 - min_gain) * score:
                     params, score = full, s
@@ -250,21 +250,23 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
 
 
 def check_swaps(params, score: float, target, opts, deadline, judge, head: bool):
-    """The repair of a full scan's body under ``REPAIR_SCORE``: the facing flipped (``FLIP``, refined fully
-    when quick-ranked within ``REPAIR_SLACK`` of the body and kept by ``REPAIR_MIN_GAIN``, as in the repair:
-    a body fitted front-to-back can explain a scan as well as 14.2 mm, against 10.6 flipped; measured on a
-    cut scan, 198.8 -> 52.1 mm V2V, BENCHMARKS "Session 24"), then the swaps (``SWAPS``) and, with
-    ``head``, the head stage, one pass; where a swap is kept, the resets next (``RESETS``: uncrossed, a
-    knee is often bent the wrong way; measured on held-out wide 5020, its body at 14.99 mm just under
-    the threshold: 20.9 -> 1.6 mm V2V, BENCHMARKS "Session 18"). Returns (params, score, moves kept)."""
-    params, score, kept = repair_limbs(params, score, target, opts, deadline, ((FLIP,),), 1, judge, slack=REPAIR_SLACK,
-                                       min_gain=REPAIR_MIN_GAIN)
-    params, score, more = repair_limbs(params, score, target, opts, deadline, (SWAPS, HEAD_STAGE) if head else (SWAPS,), 1, judge)
-    kept = kept + more
+    """The repair of a full scan's body under ``REPAIR_SCORE``: the swaps (``SWAPS``) and, with ``head``,
+    the head stage, one pass; where a swap is kept, the resets next (``RESETS``: uncrossed, a knee is
+    often bent the wrong way; measured on held-out wide 5020, its body at 14.99 mm just under the
+    threshold: 20.9 -> 1.6 mm V2V, BENCHMARKS "Session 18"); last the facing flipped (``FLIP``, refined
+    fully when quick-ranked within ``REPAIR_SLACK`` of the body and kept by ``REPAIR_MIN_GAIN``, as in
+    the repair: a body fitted front-to-back can explain a scan as well as 14.2 mm, against 10.6 flipped;
+    measured on a cut scan, 198.8 -> 52.1 mm V2V, BENCHMARKS "Session 24"). Returns (params, score,
+    moves kept)."""
+    params, score, kept = repair_limbs(params, score, target, opts, deadline, (SWAPS, HEAD_STAGE) if head else (SWAPS,), 1, judge)
     if any(m in SWAPS for m in kept):
         params, score, more = repair_limbs(params, score, target, opts, deadline, (RESETS,), 1, judge)
         kept = kept + more
-    return params, score, kept
+    # last, on the body the swaps left: tried first, a flip beat a body with crossed legs and a bent knee
+    # (a test's 48 mm; flipped, then swapped, it ended facing backwards, legs 833 mm off)
+    params, score, more = repair_limbs(params, score, target, opts, deadline, ((FLIP,),), 1, judge, slack=REPAIR_SLACK,
+                                       min_gain=REPAIR_MIN_GAIN)
+    return params, score, kept + more
 
 
 def start_score(model, points: np.ndarray, tmpl) -> float:
@@ -359,7 +361,7 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
         if fits[best][4] is None:  # refine the best on the scan's surface
             t = time.perf_counter()
             _, params, v, conf, _ = fits[best]
-            params = anny_fit.refine_to_scan(params, target.points, v, conf, fo, deadline, target.normals, border=target.border)
+            params = anny_fit.refine_to_scan(params, target.points, v, conf, fo, deadline, target.normals, border=getattr(target, "border", None))
             body_v = params.vertices(canonical=True)
             fits[best][4] = (judge(body_v), params, body_v)
             rough["body"] = fits[best][4][0] if not partial else fit_score(body_v, target.points)
