@@ -527,7 +527,7 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     a body vertex whose nearest scan point is on the border and lies more than ``BORDER_MARGIN`` beyond
     it (along the surface's outward direction there, :func:`meshreg.geometry.border_outward`) is not
     matched: a forearm through a cut of the scan's volume was dragged back onto the cut's rim, the arm
-    folding onto its own seen part (measured on 16 full scans cut at one side and 71 uncut ones,
+    folding onto its own seen part (measured on 22 full scans cut at one side and 71 uncut ones,
     BENCHMARKS "Session 24"; dropping every match to a border point instead made booth scans, whose
     soles are missing, worse).
     ``stop``: (round index, AnnyParams) -> bool, asked after each round but the last; True ends the
