@@ -79,3 +79,26 @@ def test_recovers_affine_deformation():
     x, _ = solver.run(tgt, nicp.NicpOptions(stiffness=(50.0, 20.0, 10.0, 5.0), max_inner=15, reverse_weight=0.0, max_distance=0.5))
     err = np.linalg.norm(nicp.apply_affines(v, x) - tv, axis=1)
     assert err.max() < 0.02
+
+
+def test_edges_and_border_match_a_slow_reference(rng):
+    """unique_edges and boundary_vertices (int64 edge keys) against sets of edges built face by face,
+    on an open mesh (a sphere with faces removed) with an unused vertex and int32 faces."""
+    from meshreg.geometry import boundary_vertices, unique_edges
+
+    _, f = _sphere()
+    f = f[rng.permutation(len(f))[: len(f) - 12]].astype(np.int32)
+    uses = {}
+    for tri in f:
+        for a, b in ((tri[0], tri[1]), (tri[1], tri[2]), (tri[2], tri[0])):
+            key = (min(a, b), max(a, b))
+            uses[key] = uses.get(key, 0) + 1
+    np.testing.assert_array_equal(unique_edges(f), np.array(sorted(uses)))
+    n = int(f.max()) + 2  # one vertex no face uses
+    expected = np.zeros(n, bool)
+    for (a, b), count in uses.items():
+        if count == 1:
+            expected[[a, b]] = True
+    got = boundary_vertices(f, n)
+    assert expected.any() and not expected[-1]
+    np.testing.assert_array_equal(got, expected)

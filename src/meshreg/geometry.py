@@ -5,20 +5,29 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 
-def unique_edges(faces: np.ndarray) -> np.ndarray:
-    """(F, 3) triangles -> (E, 2) undirected edges, each counted once (i < j)."""
+def _edge_keys(faces: np.ndarray) -> tuple[np.ndarray, int]:
+    """(F, 3) triangles -> each face's three edges as int64 keys i * n + j (i < j), (3F,), and n."""
+    faces = np.asarray(faces, np.int64)
+    n = int(faces.max()) + 1 if faces.size else 1
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    e = np.sort(e, axis=1)
-    return np.unique(e, axis=0)
+    return e.min(1) * n + e.max(1), n
+
+
+def unique_edges(faces: np.ndarray) -> np.ndarray:
+    """(F, 3) triangles -> (E, 2) undirected edges, each counted once (i < j), sorted."""
+    keys, n = _edge_keys(faces)
+    keys = np.unique(keys)  # one int64 per edge: ~10x faster than np.unique(axis=0) on rows
+    return np.stack([keys // n, keys % n], 1)
 
 
 def boundary_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     """(n_vertices,) bool: vertices on an edge used by exactly one face."""
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    _, inv, counts = np.unique(e, axis=0, return_inverse=True, return_counts=True)
-    border = e[counts[inv.ravel()] == 1]
+    keys, n = _edge_keys(faces)
+    uniq, counts = np.unique(keys, return_counts=True)
+    border = uniq[counts == 1]
     mask = np.zeros(n_vertices, dtype=bool)
-    mask[border.ravel()] = True
+    mask[border // n] = True
+    mask[border % n] = True
     return mask
 
 
