@@ -525,6 +525,7 @@ def test_a_limb_beyond_the_scans_border_is_not_pulled_onto_its_rim(anny):
     from meshreg import body, geometry
     from meshreg.anny_fit import FitOptions, refine_to_scan
     from meshreg.anny_params import AnnyParams
+    from meshreg.prepare import target_from_points
 
     truth = AnnyParams.neutral()
     v = truth.vertices(canonical=True)
@@ -537,17 +538,22 @@ def test_a_limb_beyond_the_scans_border_is_not_pulled_onto_its_rim(anny):
     cut_x = wrist_x - 0.08  # 8 cm of the forearm and the whole left hand are beyond the cut
     keep = pts[:, 0] < cut_x
     pts, normals = pts[keep], normals[keep]
-    border = geometry.border_points(pts, normals)
+    target = target_from_points(pts, normals)  # its border and outward directions, as prepare_target's
+    border = target.border
     rim = np.flatnonzero(border & (pts[:, 0] > cut_x - 0.02))
     assert len(rim) > 10
     out = geometry.border_outward(pts, normals, rim)
     assert np.median(out[:, 0]) > 0.8  # out of the surface at the cut: along +x
+    np.testing.assert_array_equal(target.outward[rim], out)
+    assert not target.outward[~border].any()
 
     from meshreg.methods.hybrid import FULL_SCAN_REFINEMENT
 
     full = {**FULL_SCAN_REFINEMENT, "scan_rounds": 6, "scan_unseen_rest": 0.0, "scan_drop_border": True}
     opts = FitOptions(vertex_subset=3000, **full)  # the full scans' refinement, shorter
-    kept = refine_to_scan(truth, pts, opts=opts, normals=normals, border=border)
+    kept = refine_to_scan(truth, pts, opts=opts, normals=normals, border=border, outward=target.outward)
+    inline = refine_to_scan(truth, pts, opts=opts, normals=normals, border=border)  # outward found there
+    np.testing.assert_array_equal(kept.pose, inline.pose)
     pulled = refine_to_scan(truth, pts, opts=dataclasses.replace(opts, scan_drop_border=False), normals=normals, border=border)
     err = lambda p: np.linalg.norm(p.vertices(canonical=True)[hand & left] - v[hand & left], axis=1).mean() * 1000
     assert err(kept) < 15.0 and err(pulled) > 2.5 * err(kept), (err(kept), err(pulled))  # measured 10.9 and 40.7

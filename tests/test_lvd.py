@@ -225,11 +225,11 @@ def test_mirror_vertices_is_the_left_right_symmetry():
 
 def _vertex_scan(truth):
     """A scan of a body's vertices (V, 3): every third one, with its vertex normal."""
-    from types import SimpleNamespace
+    from meshreg.prepare import target_from_points
 
     from meshreg import body, geometry
 
-    return SimpleNamespace(points=truth[::3], normals=geometry.vertex_normals(truth, body.faces())[::3])
+    return target_from_points(points=truth[::3], normals=geometry.vertex_normals(truth, body.faces())[::3])
 
 
 def _crossed_legs(opts):
@@ -351,7 +351,7 @@ def test_refinement_stopped_early_is_the_shorter_refinement():
     its second round it is exactly the 2-round refinement (the repair drops its hopeless moves so,
     and the moves it does not drop run as before)."""
     import dataclasses
-    from types import SimpleNamespace
+    from meshreg.prepare import target_from_points
 
     from meshreg import anny_fit, body, geometry
     from meshreg.anny_params import AnnyParams
@@ -360,7 +360,7 @@ def test_refinement_stopped_early_is_the_shorter_refinement():
     p = AnnyParams.neutral()
     p.pose[body.bone_labels().index("upperarm01.L")] = [0.0, 0.0, 0.7]
     truth = p.vertices(canonical=True)
-    scan = SimpleNamespace(points=truth[::3] + 0.01, normals=geometry.vertex_normals(truth, body.faces())[::3])
+    scan = target_from_points(points=truth[::3] + 0.01, normals=geometry.vertex_normals(truth, body.faces())[::3])
     opts = anny_fit.FitOptions(scan_rounds=4, vertex_subset=3000)
     asked = []
     stopped = anny_fit.refine_to_scan(AnnyParams.neutral(), scan.points, None, None, opts, Deadline(), scan.normals,
@@ -379,7 +379,7 @@ def test_full_scan_refinement_slides_further_per_round():
     with fixed scale (measured on 6 scans from LVD: after 12 rounds 9.8 -> 8.7 mm, 39.6 -> 23.8 mm,
     94.2 -> 40.1 mm); with its options off the refinement is the one before."""
     import dataclasses
-    from types import SimpleNamespace
+    from meshreg.prepare import target_from_points
 
     from meshreg import anny_fit, body, geometry
     from meshreg.anny_params import AnnyParams
@@ -393,7 +393,7 @@ def test_full_scan_refinement_slides_further_per_round():
     p.pose[labels.index("spine02")] = [0.2, 0.1, 0.0]
     truth = p.vertices(canonical=True)
     rng = np.random.default_rng(0)
-    scan = SimpleNamespace(points=truth[::3] + rng.normal(size=truth[::3].shape) * 0.002,
+    scan = target_from_points(points=truth[::3] + rng.normal(size=truth[::3].shape) * 0.002,
                            normals=geometry.vertex_normals(truth, body.faces())[::3])
     err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1).mean()
     old = anny_fit.FitOptions(scan_rounds=5, vertex_subset=3000)
@@ -417,7 +417,7 @@ def test_preconditioned_refinement_gets_nearer_in_the_same_rounds():
     translation. (With the phenotype far off as well, 240 mm at the start, it is slower: 12.4 -> 19.7 mm
     after 12 rounds; the hybrid starts from LVD's explained phenotype.)"""
     import dataclasses
-    from types import SimpleNamespace
+    from meshreg.prepare import target_from_points
 
     from meshreg import anny_fit, body, geometry
     from meshreg.anny_params import AnnyParams
@@ -431,7 +431,7 @@ def test_preconditioned_refinement_gets_nearer_in_the_same_rounds():
     p.pose[labels.index("upperleg01.R")] = [-0.5, 0.0, 0.0]
     truth = p.vertices(canonical=True)
     rng = np.random.default_rng(1)
-    scan = SimpleNamespace(points=truth[::3] + rng.normal(size=truth[::3].shape) * 0.002,
+    scan = target_from_points(points=truth[::3] + rng.normal(size=truth[::3].shape) * 0.002,
                            normals=geometry.vertex_normals(truth, body.faces())[::3])
     err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1).mean()
     on = anny_fit.FitOptions(**{**hybrid.FULL_SCAN_REFINEMENT, "scan_rounds": 12})
@@ -503,7 +503,7 @@ def test_head_repair_on_a_single_view():
     """A body fitted with its head turned (as it often is on a single view seen from behind, where
     LVD is weakest) has its head put back at rest and refined on the visible side alone: it
     explains the scan better and its head is nearer the truth."""
-    from types import SimpleNamespace
+    from meshreg.prepare import target_from_points
 
     from meshreg import anny_fit, body, geometry
     from meshreg.anny_params import AnnyParams
@@ -519,7 +519,7 @@ def test_head_repair_on_a_single_view():
     truth = p.vertices(canonical=True)
     normals = geometry.vertex_normals(truth, body.faces())
     seen = visible_from(truth, normals, 90.0)  # from behind (Anny faces -y), as a depth camera would
-    scan = SimpleNamespace(points=truth[seen], normals=normals[seen])
+    scan = target_from_points(points=truth[seen], normals=normals[seen])
     turned = AnnyParams.neutral()
     turned.pose[:] = p.pose
     turned.pose[labels.index("neck02")] = [0.0, 0.0, 0.5]
@@ -539,7 +539,7 @@ def test_single_view_refinement_keeps_the_truth():
     onto whatever hides them, and the body drifted 12-31 mm away on dev views). The single-view score
     ranks the truth above the same body with its head turned."""
     import dataclasses
-    from types import SimpleNamespace
+    from meshreg.prepare import target_from_points
 
     from meshreg import anny_fit, body, geometry
     from meshreg.api import view_score
@@ -547,7 +547,7 @@ def test_single_view_refinement_keeps_the_truth():
 
     case = body_case(6032, SynthOptions(kind="partial", wideness=0.35, yaw_deg=None, noise_mm=3.0, n_points=20_000))
     truth = anny_fit.fit_correspondences(case.gt, None, anny_fit.FitOptions())  # the case's own parameters
-    scan = SimpleNamespace(points=case.scan.points, normals=case.scan.normals)
+    scan = target_from_points(points=case.scan.points, normals=case.scan.normals)
     err = lambda params: np.linalg.norm(params.vertices(canonical=True) - case.gt, axis=1).mean()
     assert err(truth) < 0.003
     refined = anny_fit.refine_to_scan(truth, scan.points, None, None, anny_fit.FitOptions(scan_normal_match=True),
@@ -563,7 +563,7 @@ def test_head_turned_the_other_way_on_a_full_scan():
     """A full scan whose fitted head is turned as far the wrong way as the truth's is the right way
     (as LVD leaves some wide poses): the head stage keeps the mirrored head, the score drops and the
     head comes near the truth. The move itself mirrors the neck and head's turn and tilt alone."""
-    from types import SimpleNamespace
+    from meshreg.prepare import target_from_points
 
     from meshreg import anny_fit, body, geometry
     from meshreg.anny_params import AnnyParams
@@ -577,7 +577,7 @@ def test_head_turned_the_other_way_on_a_full_scan():
     p.pose[labels.index("neck01")] = [0.1, 0.05, 0.35]
     p.pose[labels.index("head")] = [0.0, 0.0, 0.25]
     truth = p.vertices(canonical=True)
-    scan = SimpleNamespace(points=truth, normals=geometry.vertex_normals(truth, body.faces()))
+    scan = target_from_points(points=truth, normals=geometry.vertex_normals(truth, body.faces()))
     wrong = hybrid.limb_move(p, hybrid.HEAD_MIRROR, None, None)
     moved = np.flatnonzero(np.any(wrong.pose != p.pose, axis=1))
     assert {labels[i] for i in moved} == {"neck01", "head"}

@@ -485,7 +485,7 @@ def fit_joints(params: AnnyParams, target: np.ndarray, opts: FitOptions | None =
 def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.ndarray | None = None,
                    weights: np.ndarray | None = None, opts: FitOptions | None = None,
                    deadline: Deadline | None = None, normals: np.ndarray | None = None, stop=None,
-                   border: np.ndarray | None = None) -> AnnyParams:
+                   border: np.ndarray | None = None, outward: np.ndarray | None = None) -> AnnyParams:
     """ICP rounds of the parametric body on scan points (N, 3), canonical metres.
 
     Each round matches scan points to their nearest body vertices (point to point) and body
@@ -525,7 +525,8 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     guess there is often far off (measured on 14 full scans cut at one side, BENCHMARKS "Session 23").
     With ``opts.scan_drop_border`` and the scan's ``border`` (N,) bool (:func:`meshreg.geometry.border_points`)
     a body vertex whose nearest scan point is on the border and lies more than ``BORDER_MARGIN`` beyond
-    it (along the surface's outward direction there, :func:`meshreg.geometry.border_outward`) is not
+    it (along the surface's outward direction there: ``outward`` (N, 3), as on
+    :class:`meshreg.prepare.Target`, or if None :func:`meshreg.geometry.border_outward`) is not
     matched: a forearm through a cut of the scan's volume was dragged back onto the cut's rim, the arm
     folding onto its own seen part (measured on 22 full scans cut at one side and 71 uncut ones,
     BENCHMARKS "Session 24"; dropping every match to a border point instead made booth scans, whose
@@ -549,7 +550,7 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     rim = None  # (scan index into pts, outward direction) of the border points among them
     if border is not None and opts.scan_drop_border and normals is not None and border[pick].any():
         at = pick[border[pick]]
-        rim = (np.flatnonzero(border[pick]), geometry.border_outward(points, normals, at))
+        rim = (np.flatnonzero(border[pick]), geometry.border_outward(points, normals, at) if outward is None else outward[at])
         on_rim = np.full(len(pts), -1)
         on_rim[rim[0]] = np.arange(len(rim[0]))
     match_normals = n_t is not None and opts.scan_normal_match

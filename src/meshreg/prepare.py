@@ -45,7 +45,9 @@ class Target:
 
     points: (N, 3) metres; normals: (N, 3) unit, oriented; border: (N,) bool;
     removed: how many raw points the cleaning dropped, by reason; kept_raw: (K,) indices of the
-    raw scan points that survived cleaning (point clouds; None for meshes, which are resampled).
+    raw scan points that survived cleaning (point clouds; None for meshes, which are resampled);
+    outward: (N, 3) at each border point the unit tangent pointing out of the surface
+    (:func:`meshreg.geometry.border_outward`), zero elsewhere.
     """
 
     points: np.ndarray
@@ -55,6 +57,25 @@ class Target:
     removed: dict
     n_raw: int
     kept_raw: np.ndarray | None = None
+    outward: np.ndarray | None = None
+
+
+def target_from_points(points: np.ndarray, normals: np.ndarray) -> Target:
+    """A target of points (N, 3) and unit normals (N, 3) already in the canonical frame (metres,
+    z up), as they are: no cleaning or downsampling; its border and outward directions as
+    :func:`prepare_target` finds them."""
+    points, normals = np.asarray(points, np.float64), np.asarray(normals, np.float64)
+    border = geometry.border_points(points, normals)
+    return Target(points=points, normals=normals, border=border, frame=frame_for("m", "z"), removed={},
+                  n_raw=len(points), outward=_outward(points, normals, border))
+
+
+def _outward(points: np.ndarray, normals: np.ndarray, border: np.ndarray) -> np.ndarray:
+    """(N, 3) :func:`meshreg.geometry.border_outward` at the border points (N,) bool, zero elsewhere."""
+    out = np.zeros_like(points)
+    if border.any():
+        out[border] = geometry.border_outward(points, normals, np.flatnonzero(border))
+    return out
 
 
 def up_rotation(up: str) -> np.ndarray:
@@ -177,7 +198,8 @@ def prepare_target(
         normals = geometry.estimate_normals(pts)
     if border is None:
         border = geometry.border_points(pts, normals)
-    return Target(points=pts, normals=normals, border=border, frame=frame, removed=removed, n_raw=n_raw, kept_raw=kept_raw)
+    return Target(points=pts, normals=normals, border=border, frame=frame, removed=removed, n_raw=n_raw, kept_raw=kept_raw,
+                  outward=_outward(pts, normals, border))
 
 
 def _voxel_for(pts: np.ndarray, count: int) -> float:

@@ -230,14 +230,14 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
                     continue
                 deadline.check("the limb repair")
                 moved = anny_fit.refine_to_scan(limb_move(params, name, quick, deadline), target.points, None, None,
-                                                quick, deadline, target.normals, stop=hopeless, border=getattr(target, "border", None))
+                                                quick, deadline, target.normals, stop=hopeless, border=target.border, outward=target.outward)
                 if len(moved.info["scan_refinement"]) < quick.scan_rounds:  # dropped as hopeless
                     continue
                 s = judge(moved.vertices(canonical=True))
                 if best is None or s < best[0]:
                     best = (s, moved, name)
             if best is not None and best[0] < (slack if k == 0 else 1.0) * score:  # (nearly) better refined quickly: refine it fully
-                full = anny_fit.refine_to_scan(best[1], target.points, None, None, opts, deadline, target.normals, border=getattr(target, "border", None))
+                full = anny_fit.refine_to_scan(best[1], target.points, None, None, opts, deadline, target.normals, border=target.border, outward=target.outward)
                 s = judge(full.vertices(canonical=True))
                 if s < (1.0 - min_gain) * score:
                     params, score = full, s
@@ -361,7 +361,7 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
         if fits[best][4] is None:  # refine the best on the scan's surface
             t = time.perf_counter()
             _, params, v, conf, _ = fits[best]
-            params = anny_fit.refine_to_scan(params, target.points, v, conf, fo, deadline, target.normals, border=getattr(target, "border", None))
+            params = anny_fit.refine_to_scan(params, target.points, v, conf, fo, deadline, target.normals, border=target.border, outward=target.outward)
             body_v = params.vertices(canonical=True)
             fits[best][4] = (judge(body_v), params, body_v)
             rough["body"] = fits[best][4][0] if not partial else fit_score(body_v, target.points)
