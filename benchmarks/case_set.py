@@ -1,7 +1,7 @@
 """The hybrid on a fixed set of synthetic cases, V2V and seconds per case: the set used to judge a change
 to the hybrid (it is chaotic: a change is judged on many cases, not one).
 
-    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|booth|sparse|scenes|fresh] [--json OUT]
+    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|booth|sparse|scenes|fresh|meshes] [--json OUT]
 
 Cases are :mod:`lvd_eval`'s (3 mm noise, any facing, 40k points): ``full``: the 9 held-out full scans
 (rest, everyday, wide; seeds 5000+) and the wide scans of the dev seeds 6000-6400 (15); ``single``: the
@@ -12,7 +12,9 @@ scans (2k / 5k / 10k points on everyday poses, 5k on wide, 3k at rest; seeds 710
 poses (seeds 7100-7102) with a floor and 3,000 stray points, in millimetres 2 m off the origin, without
 normals, and remeshed; ``fresh``: 8 wide poses (seeds 8000-8007) and 4 between everyday and wide
 (wideness 0.6, seeds 8100-8103), 40k points, 3 mm noise, any facing, first run in session 20 (no rule
-was tuned on them before).
+was tuned on them before); ``meshes``: 12 mesh scans (everyday and wide poses, seeds 7300-7302, 3 mm
+noise), remeshed as ``scenes``' (``mesh_detail`` 1, ~33k triangles) and as a dense scanner's mesh
+(``mesh_detail`` 3, ~530k triangles 1.4 mm across, under 3 mm noise: its faces' normals nearly random), first run in session 25.
 """
 from __future__ import annotations
 
@@ -61,6 +63,10 @@ def case_list(which: str) -> list:
         scenes = {"floor_stray": dict(floor=True, stray=3000), "mm_offset": dict(units="mm", offset_m=2.0),
                   "no_normals": dict(normals=False), "mesh": dict(kind="mesh")}
         out += [(name, dataclasses.replace(base, **kw), s) for name, kw in scenes.items() for s in (7100, 7101, 7102)]
+    elif which == "meshes":  # first run in session 25: mesh scans, as remeshed (detail 1) and as a dense scanner's (detail 3)
+        base = SynthOptions(kind="mesh", noise_mm=3.0, yaw_deg=None)
+        out += [(f"mesh_d{d}_w{w:g}", dataclasses.replace(base, mesh_detail=d, wideness=w), s)
+                for d in (1, 3) for w in (0.35, 0.8) for s in (7300, 7301, 7302)]
     else:
         raise SystemExit(f"unknown set {which}")
     return out

@@ -102,3 +102,19 @@ def test_edges_and_border_match_a_slow_reference(rng):
     got = boundary_vertices(f, n)
     assert expected.any() and not expected[-1]
     np.testing.assert_array_equal(got, expected)
+
+
+def test_smoothed_vertex_normals_keep_the_side_of_a_noisy_fine_mesh(rng):
+    """A unit sphere's fine mesh (edges ~2 cm) under vertex noise as large as its edges: many of its faces'
+    normals point inward, its smoothed vertex normals (``geometry.smoothed_vertex_normals``) all out; with
+    no rings they are the plain area-weighted vertex normals."""
+    from meshreg.geometry import face_normals, smoothed_vertex_normals, vertex_normals
+
+    s = trimesh.creation.icosphere(subdivisions=6)
+    v, f = np.asarray(s.vertices, float), np.asarray(s.faces, np.int64)
+    v = v + rng.normal(size=v.shape) * 0.012
+    inward = (np.einsum("nd,nd->n", face_normals(v, f), v[f].mean(1)) < 0).mean()
+    assert inward > 0.05
+    out = np.einsum("nd,nd->n", smoothed_vertex_normals(v, f, 24), v)
+    assert (out > 0).mean() > 0.999
+    np.testing.assert_allclose(smoothed_vertex_normals(v, f, 0), vertex_normals(v, f), atol=1e-12)

@@ -127,3 +127,28 @@ def test_visible_from_is_a_z_buffer():
         near, far = seen[:4000], seen[4000:]
         assert not far.any()
         assert near[n @ view > 0.5].all() and not near[n @ view < 0].any()
+
+
+def test_a_dense_noisy_mesh_scan_gets_its_surfaces_normals(anny):
+    """A mesh scan's normals are the PCA of its samples, on the side of its smoothed vertex normals
+    (``prepare.MESH_NORMALS``): on a dense scanner's mesh (``mesh_detail`` 3: triangles ~1.4 mm across under
+    3 mm noise) the faces' own normals are far off the body's surface and nearly as often inward as
+    outward; the PCA's are near it and outward."""
+    from scipy.spatial import cKDTree
+
+    from meshreg import body, geometry, prepare
+    from meshreg.prepare import make_frame, prepare_target
+
+    case = synth.body_case(7300, synth.SynthOptions(kind="mesh", noise_mm=3.0, mesh_detail=3, wideness=0.35))
+    assert len(case.scan.faces) > 400_000
+    tg = prepare_target(case.scan, make_frame(case.scan))
+    truth_n = geometry.vertex_normals(case.gt, body.faces())
+    _, near = cKDTree(case.gt).query(tg.points)
+    angle = lambda n: np.degrees(np.arccos(np.clip(np.einsum("nd,nd->n", n, truth_n[near]), -1, 1)))
+    faces_n = geometry.face_normals(case.scan.points, case.scan.faces)
+    _, fid = cKDTree(case.scan.points[case.scan.faces].mean(1)).query(tg.points)
+    assert prepare.MESH_NORMALS == "pca"
+    assert np.median(angle(tg.normals)) < 25.0 and np.median(angle(faces_n[fid])) > 60.0  # measured 19 and 84 degrees
+    # the side: out of the body on 91% (the truth's nearest vertex is itself on the wrong side for ~3%),
+    # where the faces' are on 55%
+    assert np.mean(angle(tg.normals) < 90.0) > 0.85 and np.mean(angle(faces_n[fid]) < 90.0) < 0.7

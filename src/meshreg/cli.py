@@ -128,6 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--stray", type=int, default=0, help="number of stray points")
     s.add_argument("--landmarks", type=int, default=0, help="write this many noisy landmarks")
     s.add_argument("--no-normals", action="store_true")
+    s.add_argument("--mesh-detail", type=int, default=1,
+                   help="--kind mesh: midpoint subdivisions of the remeshed body (each x4 the triangles; 3: a dense scanner's mesh)")
     s.add_argument("--format", default=None, help="scan file format (ply, obj, off, stl, xyz, npy, npz)")
 
     b = sub.add_parser("bench", help="benchmark against ground truth and trimesh's nricp_amberg")
@@ -454,13 +456,16 @@ def cmd_synth(args) -> int:
     for flag, value in (("--stray", args.stray), ("--landmarks", args.landmarks), ("--noise-mm", args.noise_mm), ("--offset", args.offset)):
         if not value >= 0:  # also NaN
             raise MeshregError(f"{flag} must be at least 0; got {value}")
+    if not 0 <= args.mesh_detail <= 4:
+        raise MeshregError(f"--mesh-detail must be 0 to 4 (4: ~2M triangles); got {args.mesh_detail}")
     fmt = args.format or ("ply" if args.kind != "mesh" else "obj")
     if args.kind == "mesh" and fmt in ("xyz", "npy", "txt"):
         raise MeshregError(f"--format {fmt} cannot hold a mesh; use ply, obj, off, stl or npz")
     if args.family == "body":
         opts = synth.SynthOptions(kind=args.kind, n_points=args.points, wideness=_pose_wideness(args.pose),
                                   noise_mm=args.noise_mm, yaw_deg=yaw, offset_m=args.offset, floor=args.floor,
-                                  stray=args.stray, units=args.units, normals=not args.no_normals, n_landmarks=args.landmarks)
+                                  stray=args.stray, units=args.units, normals=not args.no_normals, n_landmarks=args.landmarks,
+                                  mesh_detail=args.mesh_detail)
         case = synth.body_case(args.seed, opts)
     elif args.family == "ellipsoid":
         case = synth.ellipsoid_case(args.seed, n_points=args.points)

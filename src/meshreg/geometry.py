@@ -13,17 +13,25 @@ def _edge_keys(faces: np.ndarray) -> tuple[np.ndarray, int]:
     return e.min(1) * n + e.max(1), n
 
 
+def _sorted_unique(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(sorted distinct values, their counts) of int64 keys (K,), by one sort (np.unique's hashing is
+    several times slower on millions of keys)."""
+    keys = np.sort(keys)
+    first = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]]) if len(keys) else np.zeros(0, np.int64)
+    return keys[first], np.diff(np.r_[first, len(keys)])
+
+
 def unique_edges(faces: np.ndarray) -> np.ndarray:
     """(F, 3) triangles -> (E, 2) undirected edges, each counted once (i < j), sorted."""
     keys, n = _edge_keys(faces)
-    keys = np.unique(keys)  # one int64 per edge: ~10x faster than np.unique(axis=0) on rows
+    keys, _ = _sorted_unique(keys)  # one int64 per edge: ~10x faster than np.unique(axis=0) on rows
     return np.stack([keys // n, keys % n], 1)
 
 
 def boundary_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     """(n_vertices,) bool: vertices on an edge used by exactly one face."""
     keys, n = _edge_keys(faces)
-    uniq, counts = np.unique(keys, return_counts=True)
+    uniq, counts = _sorted_unique(keys)
     border = uniq[counts == 1]
     mask = np.zeros(n_vertices, dtype=bool)
     mask[border // n] = True
@@ -107,6 +115,46 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     return np.sort(idx)
 
 
+def _pca_normals(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) unoriented unit normals from the PCA of each point's k nearest points (itself included),
+    and those neighbours' indices (N, k)."""
+    _, nbr = cKDTree(points).query(points, k=k, workers=-1)
+    local = points[nbr] - points[nbr].mean(axis=1, keepdims=True)  # (N, k, 3)
+    _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))
+    return vecs[:, :, 0].copy(), nbr  # the smallest eigenvalue's vector
+
+
+def oriented_pca_normals(points: np.ndarray, reference: np.ndarray, k: int = 16) -> np.ndarray:
+    """(N, 3) unit normals of points (N, 3) from local PCA (as :func:`estimate_normals`), each turned to
+    agree with its reference normal (N, 3), which fixes the side (:func:`smoothed_vertex_normals` of a
+    mesh scan)."""
+    normals, _ = _pca_normals(points, min(k, len(points)))
+    return normals * np.where(np.einsum("nd,nd->n", normals, reference) < 0, -1.0, 1.0)[:, None]
+
+
+def smoothed_vertex_normals(vertices: np.ndarray, faces: np.ndarray, iterations: int) -> np.ndarray:
+    """(V, 3) unit vertex normals, area-weighted, summed over each vertex's mesh neighbourhood this many
+    rings deep (repeated averaging with the neighbours along the edges): on a fine, noisy mesh a face's
+    normal is far off the surface and, where noise folds a triangle, points inward, while the sum over a
+    patch (its rim's normal) keeps its side. Along the mesh, not through space, so touching surfaces
+    (fingers, thighs) do not mix."""
+    import scipy.sparse as sp
+
+    v = vertices[faces]
+    n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])  # (F, 3), length = 2 * area
+    out = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(out, faces[:, k], n)
+    if iterations > 0:
+        e = unique_edges(faces)
+        a = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
+                          shape=(len(vertices), len(vertices))).tocsr() + sp.identity(len(vertices), format="csr")
+        for _ in range(iterations):
+            out = a @ out
+            out /= max(float(np.abs(out).max()), 1e-300)  # sums grow as (degree + 1)^iterations
+    return _normalise(out)
+
+
 def estimate_normals(points: np.ndarray, k: int = 16) -> np.ndarray:
     """(N, 3) unit normals from local PCA, consistently oriented (Hoppe et al. 1992).
 
@@ -118,12 +166,7 @@ def estimate_normals(points: np.ndarray, k: int = 16) -> np.ndarray:
 
     n = len(points)
     k = min(k, n)
-    tree = cKDTree(points)
-    dist, nbr = tree.query(points, k=k, workers=-1)
-    local = points[nbr] - points[nbr].mean(axis=1, keepdims=True)  # (N, k, 3)
-    cov = np.einsum("nki,nkj->nij", local, local)
-    _, vecs = np.linalg.eigh(cov)
-    normals = vecs[:, :, 0].copy()  # smallest eigenvalue's vector
+    normals, nbr = _pca_normals(points, k)
     # weight edges by 1 - |n_i . n_j| so the tree follows smooth regions
     rows = np.repeat(np.arange(n), k - 1)
     cols = nbr[:, 1:].ravel()

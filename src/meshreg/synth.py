@@ -46,6 +46,7 @@ class SynthOptions:
     units: str = "m"  # m | cm | mm
     normals: bool = True
     n_landmarks: int = 0
+    mesh_detail: int = 1  # kind "mesh": midpoint subdivisions after the simplification (each x4 the triangles)
     landmark_noise_mm: float = 5.0
 
 
@@ -97,7 +98,9 @@ def _scan_geometry(verts, faces, opts: SynthOptions, rng):
         import trimesh
 
         v, f = fast_simplification.simplify(verts, faces, target_reduction=0.7)
-        v, f = trimesh.remesh.subdivide(np.asarray(v), np.asarray(f))
+        v, f = np.asarray(v), np.asarray(f)
+        for _ in range(opts.mesh_detail):
+            v, f = trimesh.remesh.subdivide(v, f)
         v = v + rng.normal(size=v.shape) * noise / np.sqrt(3)
         return np.asarray(v, np.float64), None, np.asarray(f, np.int64)
     n = opts.n_points if opts.kind == "points" else opts.n_points * 3
