@@ -1,7 +1,7 @@
 """The hybrid on a fixed set of synthetic cases, V2V and seconds per case: the set used to judge a change
 to the hybrid (it is chaotic: a change is judged on many cases, not one).
 
-    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|booth|sparse|scenes|fresh|meshes] [--json OUT]
+    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|booth|sparse|scenes|fresh|meshes] [--seeds A,B] [--json OUT]
 
 Cases are :mod:`lvd_eval`'s (3 mm noise, any facing, 40k points): ``full``: the 9 held-out full scans
 (rest, everyday, wide; seeds 5000+) and the wide scans of the dev seeds 6000-6400 (15); ``single``: the
@@ -108,11 +108,15 @@ def summarise(rows: list) -> dict:
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--set", default="full")
+    ap.add_argument("--seeds", help="comma-separated: only these cases of the set")
     ap.add_argument("--json")
     args = ap.parse_args()
     warm_up()
     rows = []
+    only = None if not args.seeds else {int(x) for x in args.seeds.split(",")}
     for name, opts, seed in case_list(args.set):
+        if only is not None and seed not in only:
+            continue
         row = run_case(name, opts, seed)
         rows.append(row)
         print(seed, name, row["v2v_mean_mm"], row["seconds"], row["limb_repairs"], flush=True)

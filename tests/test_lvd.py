@@ -319,6 +319,37 @@ def test_kept_swap_is_followed_by_the_resets():
     assert err(fixed) < 0.025 and score < 0.2 * s_crossed, (err(fixed), err(crossed), score, s_crossed)
 
 
+def test_swap_check_resets_the_body_before_a_swap_too():
+    """A stride (left leg forward and straight, right knee bent back; the case of meshes 7300) fitted with
+    the left knee folded: swapping the legs explains the scan better than that body, and was kept, legs
+    ~330 mm off; the swap check now also resets the body before the swap, which explains it better still,
+    and keeps that (measured: legs 123 -> 4 mm)."""
+    import dataclasses
+
+    from meshreg import anny_fit, body, geometry
+    from meshreg.api import fit_score
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+    from meshreg.prepare import target_from_points
+    from meshreg.synth import SynthOptions, body_case
+
+    opts = anny_fit.FitOptions(iters=(10, 20, 30), scan_rounds=6)
+    case = body_case(7300, SynthOptions(kind="points", n_points=1000, wideness=0.8, yaw_deg=None))
+    truth = anny_fit.fit_correspondences(case.gt, None, opts)
+    tv = truth.vertices(canonical=True)
+    scan = target_from_points(tv[::3], geometry.vertex_normals(tv, body.faces())[::3])
+    folded = dataclasses.replace(truth, pose=truth.pose.copy())
+    folded.pose[body.bone_labels().index("lowerleg01.L")] = [2.1, 0.0, 0.17]  # as the hybrid fitted it
+    judge = lambda v: fit_score(v, scan.points)
+    s_folded = judge(folded.vertices(canonical=True))
+    legs = np.isin(body.vertex_parts(), [body.PART_NAMES.index("legs"), body.PART_NAMES.index("feet")])
+    err = lambda p: np.linalg.norm(p.vertices(canonical=True) - tv, axis=1)[legs].mean()
+    swapped, s_swapped, kept = hybrid.repair_limbs(folded, s_folded, scan, opts, Deadline(), (hybrid.SWAPS,), 1, judge)
+    assert kept == ["legs swapped"] and s_swapped < s_folded and err(swapped) > 0.2, (kept, err(swapped))
+    fixed, score, kept = hybrid.check_swaps(folded, s_folded, scan, opts, Deadline(), judge, head=False)
+    assert kept == ["lower leg.L at rest"] and score < s_swapped and err(fixed) < 0.015, (kept, score, err(fixed))
+
+
 def test_reset_stage_puts_back_an_arm_fitted_far_from_its_place():
     """A body whose left arm is fitted raised over the head where the truth holds it down (as on fresh
     wide 8002, arms 100 mm off) is repaired by the reset stage's whole arm at rest: the refinement alone

@@ -253,14 +253,22 @@ def check_swaps(params, score: float, target, opts, deadline, judge, head: bool)
     """The repair of a full scan's body under ``REPAIR_SCORE``: the swaps (``SWAPS``) and, with ``head``,
     the head stage, one pass; where a swap is kept, the resets next (``RESETS``: uncrossed, a knee is
     often bent the wrong way; measured on held-out wide 5020, its body at 14.99 mm just under the
-    threshold: 20.9 -> 1.6 mm V2V, BENCHMARKS "Session 18"); last the facing flipped (``FLIP``, refined
+    threshold: 20.9 -> 1.6 mm V2V, BENCHMARKS "Session 18"), and the resets on the body before the swap
+    as well, the better-scoring of the two kept ("Session 25"); last the facing flipped (``FLIP``, refined
     fully when quick-ranked within ``REPAIR_SLACK`` of the body and kept by ``REPAIR_MIN_GAIN``, as in
     the repair: a body fitted front-to-back can explain a scan as well as 14.2 mm, against 10.6 flipped;
     measured on a cut scan, 198.8 -> 52.1 mm V2V, BENCHMARKS "Session 24"). Returns (params, score,
     moves kept)."""
+    before = (params, score)
     params, score, kept = repair_limbs(params, score, target, opts, deadline, (SWAPS, HEAD_STAGE) if head else (SWAPS,), 1, judge)
     if any(m in SWAPS for m in kept):
         params, score, more = repair_limbs(params, score, target, opts, deadline, (RESETS,), 1, judge)
+        # the resets on the body before the swap too: a knee bent the wrong way can let the swapped legs
+        # explain the scan better than the body, yet worse than the body with that knee reset (meshes 7300:
+        # 14.0 mm; swapped 7.2 mm, 83 mm V2V; reset instead 4.3 mm, 1.0 mm V2V; BENCHMARKS "Session 25")
+        alt, alt_score, alt_kept = repair_limbs(*before, target, opts, deadline, (RESETS,), 1, judge)
+        if alt_kept and alt_score < score:
+            params, score, kept, more = alt, alt_score, [], alt_kept
         kept = kept + more
     # last, on the body the swaps left: tried first, a flip beat a body with crossed legs and a bent knee
     # (a test's 48 mm; flipped, then swapped, it ended facing backwards, legs 833 mm off)
