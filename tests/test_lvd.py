@@ -350,6 +350,38 @@ def test_swap_check_resets_the_body_before_a_swap_too():
     assert kept == ["lower leg.L at rest"] and score < s_swapped and err(fixed) < 0.015, (kept, score, err(fixed))
 
 
+def test_swap_check_resets_a_folded_knee_without_a_swap():
+    """A body fitted with a knee folded (120 degrees) where the truth's leg is straight, as on meshes 7300
+    dense (12.8 mm, under ``REPAIR_SCORE``): no swap helps, and the swap check with the head stage (above
+    ``HEAD_REPAIR_SCORE``) now resets the limbs turned past ``RESET_MIN_DEG``, which puts the knee back; a
+    body with every limb near rest gets no resets."""
+    import dataclasses
+
+    from meshreg import anny_fit, body, geometry
+    from meshreg.anny_params import AnnyParams
+    from meshreg.api import fit_score
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+    from meshreg.prepare import target_from_points
+
+    opts = anny_fit.FitOptions(iters=(10, 20, 30), scan_rounds=6)
+    labels = body.bone_labels()
+    truth = AnnyParams.neutral()
+    truth.pose[labels.index("upperleg01.L")] = [-0.6, 0.0, 0.0]  # the left leg forward, straight
+    tv = truth.vertices(canonical=True)
+    scan = target_from_points(tv[::3], geometry.vertex_normals(tv, body.faces())[::3])
+    assert hybrid.folded_resets(truth) == ()
+    folded = dataclasses.replace(truth, pose=truth.pose.copy())
+    folded.pose[labels.index("lowerleg01.L")] = [2.1, 0.0, 0.0]
+    assert hybrid.folded_resets(folded) == ("lower leg.L at rest",)
+    judge = lambda v: fit_score(v, scan.points)
+    s_folded = judge(folded.vertices(canonical=True))
+    fixed, score, kept = hybrid.check_swaps(folded, s_folded, scan, opts, Deadline(), judge, head=True)
+    legs = np.isin(body.vertex_parts(), [body.PART_NAMES.index("legs"), body.PART_NAMES.index("feet")])
+    err = lambda p: np.linalg.norm(p.vertices(canonical=True) - tv, axis=1)[legs].mean()
+    assert "lower leg.L at rest" in kept and err(fixed) < 0.01 < err(folded), (kept, err(fixed), err(folded))
+
+
 def test_reset_stage_puts_back_an_arm_fitted_far_from_its_place():
     """A body whose left arm is fitted raised over the head where the truth holds it down (as on fresh
     wide 8002, arms 100 mm off) is repaired by the reset stage's whole arm at rest: the refinement alone

@@ -24,7 +24,12 @@
    arms, swapped left for right (``SWAPS``: refined
    this far, a body with crossed legs explains the scan almost as well as the truth: ``fit_score`` 8.9
    against 5.4 mm on a held-out scan, under every threshold); where a swap is kept, a lower leg,
-   forearm or whole arm put back at rest is tried next (``RESETS``: uncrossed, a knee is often bent the wrong way). If the refined body still explains a full
+   forearm or whole arm put back at rest is tried next (``RESETS``: uncrossed, a knee is often bent the wrong way),
+   on the swapped body and on the body before the swap, the better-scoring kept (a knee folded the wrong
+   way can let swapped legs explain the scan better than the body, yet worse than the body with the knee
+   reset); where none is kept and the body scores above ``HEAD_REPAIR_SCORE``, the resets of its limbs
+   turned far from rest (``RESET_MIN_DEG``) are tried on it.
+   If the refined body still explains a full
    scan poorly (``REPAIR_SCORE``), it is repaired
    (:func:`repair_limbs`): first the facing flipped (``FLIP``: LVD's gross failures on wide poses
    put the body front-to-back; measured on 18 wide scans, 464.5 -> 25.2, 397.1 -> 10.9 and 323.4 ->
@@ -194,6 +199,19 @@ def limb_move(params, name: str, opts, deadline):
     return out
 
 
+RESET_MIN_DEG = 60.0  # the swap check's resets without a kept swap: only of a limb whose top bone is turned at least this far
+
+
+def folded_resets(params) -> tuple:
+    """The moves of ``RESETS`` whose top bone (``RESET_TOP``: the knee, elbow or shoulder) ``params`` turns at
+    least ``RESET_MIN_DEG`` from rest."""
+    from meshreg import body
+
+    labels = body.bone_labels()
+    turn = lambda name: np.degrees(np.linalg.norm(params.pose[labels.index(RESET_TOP[name])]))
+    return tuple(m for m in RESETS if turn(m) >= RESET_MIN_DEG)
+
+
 def repair_limbs(params, score: float, target, opts, deadline, stages=None, passes: int = REPAIR_PASSES, judge=None,
                  slack: float = 1.0, min_gain: float = 0.0):
     """Repair of a refined body that explains the scan poorly: in each stage every move
@@ -254,7 +272,9 @@ def check_swaps(params, score: float, target, opts, deadline, judge, head: bool)
     the head stage, one pass; where a swap is kept, the resets next (``RESETS``: uncrossed, a knee is
     often bent the wrong way; measured on held-out wide 5020, its body at 14.99 mm just under the
     threshold: 20.9 -> 1.6 mm V2V, BENCHMARKS "Session 18"), and the resets on the body before the swap
-    as well, the better-scoring of the two kept ("Session 25"); last the facing flipped (``FLIP``, refined
+    as well, the better-scoring of the two kept ("Session 25"); with ``head`` and no swap kept, the resets
+    of the limbs turned at least ``RESET_MIN_DEG`` (:func:`folded_resets`; kept by ``REPAIR_MIN_GAIN``;
+    "Session 25"); last the facing flipped (``FLIP``, refined
     fully when quick-ranked within ``REPAIR_SLACK`` of the body and kept by ``REPAIR_MIN_GAIN``, as in
     the repair: a body fitted front-to-back can explain a scan as well as 14.2 mm, against 10.6 flipped;
     measured on a cut scan, 198.8 -> 52.1 mm V2V, BENCHMARKS "Session 24"). Returns (params, score,
@@ -269,6 +289,12 @@ def check_swaps(params, score: float, target, opts, deadline, judge, head: bool)
         alt, alt_score, alt_kept = repair_limbs(*before, target, opts, deadline, (RESETS,), 1, judge)
         if alt_kept and alt_score < score:
             params, score, kept, more = alt, alt_score, [], alt_kept
+        kept = kept + more
+    elif head and folded_resets(params):  # explaining the scan this poorly (above HEAD_REPAIR_SCORE), a knee or
+        # elbow folded far may be folded the wrong way (meshes 7300 dense: 12.8 mm, 51.2 mm V2V; the left lower
+        # leg at rest 3.4 mm, 1.1 mm V2V); a limb near rest is not tried (its reset ends where the body is)
+        params, score, more = repair_limbs(params, score, target, opts, deadline, (folded_resets(params),), 1, judge,
+                                           min_gain=REPAIR_MIN_GAIN)
         kept = kept + more
     # last, on the body the swaps left: tried first, a flip beat a body with crossed legs and a bent knee
     # (a test's 48 mm; flipped, then swapped, it ended facing backwards, legs 833 mm off)
