@@ -146,9 +146,7 @@ def smoothed_vertex_normals(vertices: np.ndarray, faces: np.ndarray, iterations:
     for k in range(3):
         np.add.at(out, faces[:, k], n)
     if iterations > 0:
-        e = unique_edges(faces)
-        a = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
-                          shape=(len(vertices), len(vertices))).tocsr() + sp.identity(len(vertices), format="csr")
+        a = _adjacency(len(vertices), faces) + sp.identity(len(vertices), format="csr")
         for _ in range(iterations):
             out = a @ out
             out /= max(float(np.abs(out).max()), 1e-300)  # sums grow as (degree + 1)^iterations
@@ -217,13 +215,20 @@ def border_outward(points: np.ndarray, normals: np.ndarray, at: np.ndarray, k: i
     return _normalise(off)
 
 
+def _adjacency(n_vertices: int, faces: np.ndarray):
+    """(V, V) sparse CSR 0/1 matrix of the mesh's edges, both directions."""
+    import scipy.sparse as sp
+
+    e = unique_edges(faces)
+    return sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
+                         shape=(n_vertices, n_vertices)).tocsr()
+
+
 def uniform_laplacian(n_vertices: int, faces: np.ndarray):
     """(V, V) sparse graph Laplacian I - D^-1 A over the mesh edges (isolated vertices: zero rows)."""
     import scipy.sparse as sp
 
-    e = unique_edges(faces)
-    a = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
-                      shape=(n_vertices, n_vertices)).tocsr()
+    a = _adjacency(n_vertices, faces)
     deg = np.asarray(a.sum(axis=1)).ravel()
     inv = np.where(deg > 0, 1.0 / np.maximum(deg, 1), 0.0)
     return (sp.diags((deg > 0).astype(np.float64)) - sp.diags(inv) @ a).tocsr()

@@ -290,10 +290,10 @@ def check_swaps(params, score: float, target, opts, deadline, judge, head: bool)
         if alt_kept and alt_score < score:
             params, score, kept, more = alt, alt_score, [], alt_kept
         kept = kept + more
-    elif head and folded_resets(params):  # explaining the scan this poorly (above HEAD_REPAIR_SCORE), a knee or
+    elif head and (folded := folded_resets(params)):  # explaining the scan this poorly (above HEAD_REPAIR_SCORE), a knee or
         # elbow folded far may be folded the wrong way (meshes 7300 dense: 12.8 mm, 51.2 mm V2V; the left lower
         # leg at rest 3.4 mm, 1.1 mm V2V); a limb near rest is not tried (its reset ends where the body is)
-        params, score, more = repair_limbs(params, score, target, opts, deadline, (folded_resets(params),), 1, judge,
+        params, score, more = repair_limbs(params, score, target, opts, deadline, (folded,), 1, judge,
                                            min_gain=REPAIR_MIN_GAIN)
         kept = kept + more
     # last, on the body the swaps left: tried first, a flip beat a body with crossed legs and a bent knee
