@@ -1,7 +1,7 @@
 """The hybrid on a fixed set of synthetic cases, V2V and seconds per case: the set used to judge a change
 to the hybrid (it is chaotic: a change is judged on many cases, not one).
 
-    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|booth|sparse|scenes|fresh|meshes] [--seeds A,B] [--json OUT]
+    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|depth|booth|sparse|scenes|fresh|meshes] [--seeds A,B] [--json OUT]
 
 Cases are :mod:`lvd_eval`'s (3 mm noise, any facing, 40k points): ``full``: the 9 held-out full scans
 (rest, everyday, wide; seeds 5000+) and the wide scans of the dev seeds 6000-6400 (15); ``single``: the
@@ -14,7 +14,9 @@ normals, and remeshed; ``fresh``: 8 wide poses (seeds 8000-8007) and 4 between e
 (wideness 0.6, seeds 8100-8103), 40k points, 3 mm noise, any facing, first run in session 20 (no rule
 was tuned on them before); ``meshes``: 12 mesh scans (everyday and wide poses, seeds 7300-7302, 3 mm
 noise), remeshed as ``scenes``' (``mesh_detail`` 1, ~33k triangles) and as a dense scanner's mesh
-(``mesh_detail`` 3, ~530k triangles 1.4 mm across, under 3 mm noise: its faces' normals nearly random), first run in session 25.
+(``mesh_detail`` 3, ~530k triangles 1.4 mm across, under 3 mm noise: its faces' normals nearly random), first run in session 25;
+``depth``: ``single``'s bodies, poses and views seen by a pinhole camera (a depth sensor) 2 m from the body's centre
+(``SynthOptions.camera_m``), first run in session 26.
 """
 from __future__ import annotations
 
@@ -31,6 +33,7 @@ from meshreg.prepare import UNIT_SCALE
 from meshreg.synth import SynthOptions, body_case
 
 DEV = (6000, 6100, 6200, 6300, 6400)
+DEPTH_CAMERA_M = 2.0  # set "depth": the pinhole camera's distance from the body's centre
 
 
 def case_list(which: str) -> list:
@@ -45,10 +48,12 @@ def case_list(which: str) -> list:
     elif which == "booth":  # the 9 held-out full scans' bodies and poses, as a booth scanner sees them
         out += [(f"{k}_booth_{i}", dataclasses.replace(by_name[f"{k}_points_{i}"][0], kind="booth"), by_name[f"{k}_points_{i}"][1])
                 for k in ("rest", "everyday", "wide") for i in range(3)]
-    elif which == "single":
+    elif which in ("single", "depth"):  # depth: the same views, by a pinhole camera 2 m away (first run in session 26)
         for s0 in (5000, 6000, 6003) + DEV[1:] + (6500,):
-            out += [(f"everyday_partial_{i}", by_name[f"everyday_partial_{i}"][0], by_name[f"everyday_partial_{i}"][1] + s0 - 5000)
-                    for i in range(3)]
+            out += [(f"everyday_partial_{i}" if which == "single" else f"depth_partial_{i}",
+                     by_name[f"everyday_partial_{i}"][0] if which == "single" else
+                     dataclasses.replace(by_name[f"everyday_partial_{i}"][0], camera_m=DEPTH_CAMERA_M),
+                     by_name[f"everyday_partial_{i}"][1] + s0 - 5000) for i in range(3)]
     elif which == "sparse":
         base = SynthOptions(kind="points", noise_mm=3.0, yaw_deg=None)
         grid = [(n, 0.35, s) for n in (2000, 5000, 10000) for s in (7100, 7101, 7102)]

@@ -129,6 +129,24 @@ def test_visible_from_is_a_z_buffer():
         assert near[n @ view > 0.5].all() and not near[n @ view < 0].any()
 
 
+def test_a_pinhole_camera_sees_less_than_a_hemisphere():
+    """A pinhole camera (``SynthOptions.camera_m``) sees a sphere's cap that faces its eye, which near the
+    sphere is less than the half facing its direction (an orthographic camera's), and nothing of a sphere
+    behind it, though rays reach past the near sphere's rim."""
+    rng = np.random.default_rng(0)
+    n = rng.normal(size=(20000, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    r, d = 0.2, 0.6  # a sphere of 20 cm seen from 60 cm: the cap within acos(r / d) = 70.5 degrees of the eye
+    pts = np.vstack([n * r, n * r - [1.0, 0.0, 0.0]])  # a second sphere 1 m behind the first, along the gaze
+    seen = synth.visible_from_point(pts, np.vstack([n, n]), np.zeros(3), 0.0, d, pixel=0.02)
+    near, far = seen[:20000], seen[20000:]
+    eye = np.array([d, 0.0, 0.0])
+    facing = np.einsum("nd,nd->n", n, eye - n * r) / np.linalg.norm(eye - n * r, axis=1)
+    assert not far.any()
+    assert near[facing > 0.3].mean() > 0.97 and not near[facing < 0].any()
+    assert 0.25 < near.mean() < (1 - r / d) / 2  # within the cap, (1 - cos 70.5) / 2 of the sphere (orthographic: 1 / 2)
+
+
 def test_a_dense_noisy_mesh_scan_gets_its_surfaces_normals(anny):
     """A mesh scan's normals are the PCA of its samples, on the side of its smoothed vertex normals
     (``prepare.MESH_NORMALS``): on a dense scanner's mesh (``mesh_detail`` 3: triangles ~1.4 mm across under

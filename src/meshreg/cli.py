@@ -130,6 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-normals", action="store_true")
     s.add_argument("--mesh-detail", type=int, default=1,
                    help="--kind mesh: midpoint subdivisions of the remeshed body (each x4 the triangles; 3: a dense scanner's mesh)")
+    s.add_argument("--camera-m", type=float, default=0.0,
+                   help="--kind partial: 0, an orthographic camera; else a pinhole camera (a depth sensor) this many metres away")
     s.add_argument("--format", default=None, help="scan file format (ply, obj, off, stl, xyz, npy, npz)")
 
     b = sub.add_parser("bench", help="benchmark against ground truth and trimesh's nricp_amberg")
@@ -458,6 +460,10 @@ def cmd_synth(args) -> int:
             raise MeshregError(f"{flag} must be at least 0; got {value}")
     if not 0 <= args.mesh_detail <= 4:
         raise MeshregError(f"--mesh-detail must be 0 to 4 (4: ~2M triangles); got {args.mesh_detail}")
+    if not (args.camera_m == 0 or 0.5 <= args.camera_m <= 100):  # also NaN
+        raise MeshregError(f"--camera-m must be 0 (orthographic) or 0.5 to 100 metres; got {args.camera_m}")
+    if args.camera_m and args.kind != "partial":
+        raise MeshregError(f"--camera-m is for --kind partial (one view); got --kind {args.kind}")
     fmt = args.format or ("ply" if args.kind != "mesh" else "obj")
     if args.kind == "mesh" and fmt in ("xyz", "npy", "txt"):
         raise MeshregError(f"--format {fmt} cannot hold a mesh; use ply, obj, off, stl or npz")
@@ -465,7 +471,7 @@ def cmd_synth(args) -> int:
         opts = synth.SynthOptions(kind=args.kind, n_points=args.points, wideness=_pose_wideness(args.pose),
                                   noise_mm=args.noise_mm, yaw_deg=yaw, offset_m=args.offset, floor=args.floor,
                                   stray=args.stray, units=args.units, normals=not args.no_normals, n_landmarks=args.landmarks,
-                                  mesh_detail=args.mesh_detail)
+                                  mesh_detail=args.mesh_detail, camera_m=args.camera_m)
         case = synth.body_case(args.seed, opts)
     elif args.family == "ellipsoid":
         case = synth.ellipsoid_case(args.seed, n_points=args.points)

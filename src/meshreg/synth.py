@@ -47,6 +47,7 @@ class SynthOptions:
     normals: bool = True
     n_landmarks: int = 0
     mesh_detail: int = 1  # kind "mesh": midpoint subdivisions after the simplification (each x4 the triangles)
+    camera_m: float = 0.0  # kind "partial": 0, an orthographic camera; > 0, a pinhole camera (a depth sensor) this far from the body
     landmark_noise_mm: float = 5.0
 
 
@@ -108,7 +109,11 @@ def _scan_geometry(verts, faces, opts: SynthOptions, rng):
     nrm = geometry.face_normals(verts, faces)[fid]
     if opts.kind in ("partial", "booth"):
         if opts.kind == "partial":
-            keep = visible_from(pts, nrm, rng.uniform(-180, 180))
+            azimuth = rng.uniform(-180, 180)
+            if opts.camera_m > 0:  # at the height of the body's centre (a tripod at ~1 m), facing it
+                keep = visible_from_point(pts, nrm, verts.mean(axis=0), azimuth, opts.camera_m)
+            else:
+                keep = visible_from(pts, nrm, azimuth)
         else:  # a booth scanner: cameras around the body, none seeing at grazing angles, so the soles, the
             # top of the head and the occluded parts (armpits, crotch, between the legs) are missing
             step = 360.0 / BOOTH_CAMERAS
@@ -134,6 +139,29 @@ def visible_from(points, normals, azimuth_deg: float, pixel: float = 0.008, min_
     view = np.array([np.cos(a), np.sin(a), 0.0])  # camera direction of gaze is -view
     right = np.array([-np.sin(a), np.cos(a), 0.0])
     return geometry.visible_from(points, normals, view, right, np.array([0.0, 0.0, 1.0]), pixel, min_cos)
+
+
+def visible_from_point(points, normals, centre, azimuth_deg: float, distance: float, pixel: float = 0.008,
+                       min_cos: float = 0.05) -> np.ndarray:
+    """(N,) bool: points seen by a pinhole camera ``distance`` (m) from ``centre`` (3,) horizontally along
+    ``azimuth``, looking at it: a z-buffer over image cells ``pixel`` wide at ``distance`` (rays through
+    the camera's eye, not parallel lines), keeping the nearest points of each cell, of those the ones
+    facing the camera (cosine with their ray above ``min_cos``)."""
+    a = np.deg2rad(azimuth_deg)
+    back = np.array([np.cos(a), np.sin(a), 0.0])  # from the centre toward the camera
+    eye = np.asarray(centre, np.float64) + distance * back
+    right, up = np.array([-np.sin(a), np.cos(a), 0.0]), np.array([0.0, 0.0, 1.0])
+    ray = points - eye  # (N, 3)
+    depth = -(ray @ back)  # along the optical axis, > 0 in front of the camera
+    ahead = depth > 1e-6
+    image = np.stack([ray @ right, ray @ up], axis=1) / np.where(ahead, depth, 1.0)[:, None] * distance
+    cell = np.floor(image / pixel).astype(np.int64)
+    cell -= cell.min(axis=0)
+    key = cell[:, 0] * (cell[:, 1].max() + 1) + cell[:, 1]
+    nearest = np.full(key.max() + 1, np.inf)
+    np.minimum.at(nearest, key[ahead], depth[ahead])
+    facing = -np.einsum("nd,nd->n", normals, ray) / np.maximum(np.linalg.norm(ray, axis=1), 1e-12) > min_cos
+    return ahead & (depth < nearest[key] + 1.5 * pixel) & facing
 
 
 def _add_floor(pts, nrm, verts, rng, density=20000):
