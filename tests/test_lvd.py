@@ -596,6 +596,43 @@ def test_head_repair_on_a_single_view():
     assert err(fixed) < 0.3 * err(turned), (err(fixed), err(turned))
 
 
+def test_arm_reset_on_a_single_view():
+    """A body fitted with its forearm folded forward, out of a rear camera's sight, where the truth's hangs
+    at its side (a local minimum: refined, the body explains the view 40 mm badly), has the arm put back
+    at rest by the single views' reset stage (``SINGLE_VIEW_RESETS``), judged by ``view_score``: the move
+    is kept, the score drops and the forearm comes near the truth."""
+    from meshreg.prepare import target_from_points
+
+    from meshreg import anny_fit, body, geometry
+    from meshreg.anny_params import AnnyParams
+    from meshreg.api import view_score
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+    from meshreg.synth import visible_from
+
+    labels = body.bone_labels()
+    p = AnnyParams.neutral()
+    p.pose[labels.index("lowerarm01.R")] = [0.0, 0.0, 0.15]
+    truth = p.vertices(canonical=True)
+    faces = body.faces()
+    normals = geometry.vertex_normals(truth, faces)
+    seen = visible_from(truth, normals, 90.0)  # from behind (Anny faces -y)
+    scan = target_from_points(points=truth[seen], normals=normals[seen])
+    bent = AnnyParams.neutral()
+    bent.pose[:] = p.pose
+    bent.pose[labels.index("lowerarm01.R")] = [-1.6, 0.0, 0.0]  # the elbow folded 90 degrees, the forearm forward, hidden
+    judge = lambda v: view_score(v, faces, scan.points, scan.normals)
+    opts = anny_fit.FitOptions(scan_rounds=4, scan_normal_match=True)
+    bent = anny_fit.refine_to_scan(bent, scan.points, None, None, opts, normals=scan.normals)  # as the hybrid has it
+    s_bent = judge(bent.vertices(canonical=True))
+    fixed, score, kept = hybrid.repair_limbs(bent, s_bent, scan, opts, Deadline(), stages=(hybrid.SINGLE_VIEW_RESETS,), passes=1,
+                                             judge=judge)
+    arm = np.isin(body.dominant_bones(), hybrid.descendants("lowerarm01.R"))
+    err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1)[arm].mean()
+    assert kept in (["forearm.R at rest"], ["arm.R at rest"]) and score < 0.2 * s_bent, (kept, score, s_bent)
+    assert err(fixed) < 0.2 * err(bent), (err(fixed), err(bent))
+
+
 def test_single_view_refinement_keeps_the_truth():
     """Refined on a single view seen from behind, starting at the truth, the body stays there: only
     the vertices its camera could see are matched to the scan (matching the occluded ones pulled them

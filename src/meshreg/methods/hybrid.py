@@ -42,10 +42,13 @@
    ``REPAIR_SCORE`` the head stage runs after the swaps, alone (measured on 18 wide scans: 31.6 -> 7.3, 24.3 -> 9.4,
    25.2 -> 15.1 mm, where the fitted head was turned 37-39 degrees the wrong way; on everyday full
    scans 5.0 -> 3.0 and 6.4 -> 4.2 mm; 3-5 s more). Not on single views, where ``fit_score`` cannot see
-   the unseen side (measured: a leg swap chosen there went 24.5 -> 179.6 mm); there the one move is the neck and
+   the unseen side (measured: a leg swap chosen there went 24.5 -> 179.6 mm); there the first move is the neck and
    head put back at rest (``HEAD_RESET``): LVD is weakest on views from behind, and the fitted
    head turns 30-60 degrees with its errors (measured on 24 single views: 15 better, by up to
-   57 mm, one 2.6 mm worse, mean 42.4 -> 35.8 mm; ``limb_repairs`` in the report names it).
+   57 mm, one 2.6 mm worse, mean 42.4 -> 35.8 mm; ``limb_repairs`` in the report names it), then a
+   forearm or a whole arm put back at rest (``SINGLE_VIEW_RESETS``, judged by ``view_score``: a forearm fitted
+   out of the camera's sight where the scan shows it elsewhere; measured on 24 orthographic and 24 depth-camera
+   views: 11 better, by 1.3-48.6 mm, none worse; 5-7 s more a view).
 5. NICP, started from that posed body with its stiffest levels skipped, brings it onto the surface.
 6. If even the best body explains the scan badly (``FALLBACK_SCORE``), or the fitted pose is
    close to rest (``MILD_POSE_DEG``: there NICP alone from the rest template needs no twist of
@@ -134,6 +137,7 @@ FLIP = "facing flipped"  # the repair's first stage (first pass only): the body 
 SWAPS = ("legs swapped", "arms swapped")  # its second
 RESETS = ("lower leg.L at rest", "lower leg.R at rest", "forearm.L at rest", "forearm.R at rest", "arm.L at rest",
           "arm.R at rest")  # its third (the whole leg at rest measured too, session 20: never kept, 3-9 s more a scan)
+SINGLE_VIEW_RESETS = RESETS[2:]  # the single views' second stage: the forearms and whole arms at rest (BENCHMARKS "Session 26")
 HEAD_RESET = "head at rest"  # the single views' move: the neck and head (and the eyes) at rest
 HEAD_MIRROR = "head turned the other way"  # the neck and head's turn and tilt mirrored left for right
 HEAD_STAGE = (HEAD_MIRROR, HEAD_RESET)  # the full scans' fourth stage, and their only one from HEAD_REPAIR_SCORE up to REPAIR_SCORE
@@ -423,7 +427,7 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
         params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, judge=judge, slack=REPAIR_SLACK,
                                                    min_gain=REPAIR_MIN_GAIN)
     elif partial:
-        params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, ((HEAD_RESET,),), 1, judge)
+        params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, ((HEAD_RESET,), SINGLE_VIEW_RESETS), 1, judge)
     else:
         params, body_score, repairs = check_swaps(params, body_score, target, fo, deadline, judge, head)
     body_v = params.vertices(canonical=True)
