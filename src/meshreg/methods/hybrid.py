@@ -138,7 +138,7 @@ SWAPS = ("legs swapped", "arms swapped")  # its second
 RESETS = ("lower leg.L at rest", "lower leg.R at rest", "forearm.L at rest", "forearm.R at rest", "arm.L at rest",
           "arm.R at rest")  # its third (the whole leg at rest measured too, session 20: never kept, 3-9 s more a scan)
 SINGLE_VIEW_RESETS = RESETS[2:]  # the single views' second stage: the forearms and whole arms at rest (BENCHMARKS "Session 26")
-HEAD_RESET = "head at rest"  # the single views' move: the neck and head (and the eyes) at rest
+HEAD_RESET = "head at rest"  # the single views' first move: the neck and head (and the eyes) at rest
 HEAD_MIRROR = "head turned the other way"  # the neck and head's turn and tilt mirrored left for right
 HEAD_STAGE = (HEAD_MIRROR, HEAD_RESET)  # the full scans' fourth stage, and their only one from HEAD_REPAIR_SCORE up to REPAIR_SCORE
 STAGES = ((FLIP,), SWAPS, RESETS, HEAD_STAGE)
