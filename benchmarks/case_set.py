@@ -49,11 +49,11 @@ def case_list(which: str) -> list:
         out += [(f"{k}_booth_{i}", dataclasses.replace(by_name[f"{k}_points_{i}"][0], kind="booth"), by_name[f"{k}_points_{i}"][1])
                 for k in ("rest", "everyday", "wide") for i in range(3)]
     elif which in ("single", "depth"):  # depth: the same views, by a pinhole camera 2 m away (first run in session 26)
+        prefix, camera = ("everyday", 0.0) if which == "single" else ("depth", DEPTH_CAMERA_M)
         for s0 in (5000, 6000, 6003) + DEV[1:] + (6500,):
-            out += [(f"everyday_partial_{i}" if which == "single" else f"depth_partial_{i}",
-                     by_name[f"everyday_partial_{i}"][0] if which == "single" else
-                     dataclasses.replace(by_name[f"everyday_partial_{i}"][0], camera_m=DEPTH_CAMERA_M),
-                     by_name[f"everyday_partial_{i}"][1] + s0 - 5000) for i in range(3)]
+            for i in range(3):
+                opts, seed = by_name[f"everyday_partial_{i}"]
+                out.append((f"{prefix}_partial_{i}", dataclasses.replace(opts, camera_m=camera), seed + s0 - 5000))
     elif which == "sparse":
         base = SynthOptions(kind="points", noise_mm=3.0, yaw_deg=None)
         grid = [(n, 0.35, s) for n in (2000, 5000, 10000) for s in (7100, 7101, 7102)]

@@ -99,13 +99,19 @@ def visible_from(points: np.ndarray, normals: np.ndarray, view: np.ndarray, righ
     """(N,) bool: the points (N, 3) an orthographic camera looking along -``view`` sees (image axes
     ``right``, ``up``; all unit (3,)): in each ``pixel``-sized cell (a z-buffer) the front-most, those
     within 1.5 cells of it whose normals (N, 3) face the camera (cosine above ``min_cos``)."""
-    depth = points @ view  # larger = closer to the camera
-    u = np.floor(points @ right / pixel).astype(np.int64)
-    w = np.floor(points @ up / pixel).astype(np.int64)
-    key = (u - u.min()) * (w.max() - w.min() + 1) + (w - w.min())
+    image = np.stack([points @ right, points @ up], axis=1)
+    return front_most(image, points @ view, pixel) & (normals @ view > min_cos)
+
+
+def front_most(image: np.ndarray, nearness: np.ndarray, pixel: float) -> np.ndarray:
+    """A z-buffer: (N,) bool, the points whose image positions (N, 2) share a ``pixel``-sized cell with
+    no point more than 1.5 cells nearer the camera (``nearness`` (N,), larger = nearer)."""
+    cell = np.floor(image / pixel).astype(np.int64)
+    cell -= cell.min(axis=0)
+    key = cell[:, 0] * (cell[:, 1].max() + 1) + cell[:, 1]
     front = np.full(key.max() + 1, -np.inf)
-    np.maximum.at(front, key, depth)
-    return (depth > front[key] - 1.5 * pixel) & (normals @ view > min_cos)
+    np.maximum.at(front, key, nearness)
+    return nearness > front[key] - 1.5 * pixel
 
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:

@@ -154,14 +154,11 @@ def visible_from_point(points, normals, centre, azimuth_deg: float, distance: fl
     ray = points - eye  # (N, 3)
     depth = -(ray @ back)  # along the optical axis, > 0 in front of the camera
     ahead = depth > 1e-6
-    image = np.stack([ray @ right, ray @ up], axis=1) / np.where(ahead, depth, 1.0)[:, None] * distance
-    cell = np.floor(image / pixel).astype(np.int64)
-    cell -= cell.min(axis=0)
-    key = cell[:, 0] * (cell[:, 1].max() + 1) + cell[:, 1]
-    nearest = np.full(key.max() + 1, np.inf)
-    np.minimum.at(nearest, key[ahead], depth[ahead])
+    seen = np.zeros(len(points), bool)
+    image = np.stack([ray[ahead] @ right, ray[ahead] @ up], axis=1) / depth[ahead, None] * distance
+    seen[ahead] = geometry.front_most(image, -depth[ahead], pixel)
     facing = -np.einsum("nd,nd->n", normals, ray) / np.maximum(np.linalg.norm(ray, axis=1), 1e-12) > min_cos
-    return ahead & (depth < nearest[key] + 1.5 * pixel) & facing
+    return seen & facing
 
 
 def _add_floor(pts, nrm, verts, rng, density=20000):
