@@ -294,6 +294,23 @@ def test_fit_recovers_a_generated_mesh(anny):
     assert _angle_deg(fit.rotation, truth.rotation) < 5.0  # the pelvis tilt trades with the hips and spine
 
 
+def test_a_phenotype_started_at_its_bound_still_moves(anny):
+    """A phenotype started at 0 or 1 (where the Gauss-Newton start clips it) is still fitted: the fit
+    optimises u with phenotype = (1 + sin u) / 2, whose gradient in u is 0 at the bounds; before
+    ``PHENOTYPE_MARGIN`` such a start stayed at its bound for good."""
+    import dataclasses
+
+    from meshreg.anny_fit import fit_correspondences
+
+    truth, _ = _truth(9, 0.0)
+    truth.phenotype = np.array([0.5, 0.3, 0.6, 0.4, 0.7, 0.5])
+    start = dataclasses.replace(truth, phenotype=np.array([0.5, 0.3, 0.6, 0.4, 0.0, 0.5]))  # height at 0
+    fit = fit_correspondences(truth.vertices(canonical=True), init=start)
+    assert abs(fit.phenotype[4] - 0.7) < 0.1, fit.phenotype  # measured 0.67 (before: 0.00)
+    v2v_mm = np.linalg.norm(fit.vertices(canonical=True) - truth.vertices(canonical=True), axis=1).mean() * 1000
+    assert v2v_mm < 3.0, v2v_mm  # measured 0.56 mm
+
+
 def test_pose_prior_keeps_joints_within_limits(anny):
     """Knees and elbows bent the impossible way in the target stay (nearly) within their limits."""
     from meshreg import body

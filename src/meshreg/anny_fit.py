@@ -11,7 +11,8 @@ differentiable model (~9 ms per evaluation with the gradient on this CPU, ~6 ms 
 3. everything: + hands, feet, toes and the rest, with a weak pull toward rest.
 
 The pose prior is a squared hinge outside the joint limits of :mod:`meshreg.poses`; the
-phenotype is bounded by construction (``0.5 + 0.5 sin u``) with a weak pull toward the mean.
+phenotype is bounded by construction (``0.5 + 0.5 sin u``, each fit starting ``PHENOTYPE_MARGIN``
+inside the bounds, where the gradient in u is not 0) with a weak pull toward the mean.
 A raw scan is registered first; the fit is then refined on the scan's surface (ICP rounds on
 the parametric body). "Anny+D" offsets are solved last, in closed form (a sparse Laplacian-
 smoothed least squares), in the rest space so they re-pose with the body.
@@ -92,6 +93,18 @@ def limit_arrays():
     return lo, hi
 
 
+PHENOTYPE_MARGIN = 0.02  # a phenotype is optimised from at least this far inside [0, 1] (see phenotype_angles)
+
+
+def phenotype_angles(phenotype: np.ndarray) -> np.ndarray:
+    """(6,) the angles u that the fit optimises, phenotype = (1 + sin u) / 2, from phenotypes (6,) in
+    [0, 1] moved ``PHENOTYPE_MARGIN`` inside it: at 0 or 1 exactly the gradient in u is 0, and a
+    phenotype that the Gauss-Newton start clipped there could never move again (measured: a tall
+    toddler fitted at height 0.00, 14.4 mm from the truth; restarted at the mean phenotype, 1.4 mm)."""
+    inside = np.clip(np.asarray(phenotype, np.float64), PHENOTYPE_MARGIN, 1.0 - PHENOTYPE_MARGIN)
+    return np.arcsin(2.0 * inside - 1.0)
+
+
 class _Problem:
     """The parameters being optimised and the prior terms; ``body()`` gives (V, 3) vertices."""
 
@@ -99,7 +112,7 @@ class _Problem:
         self.opts = opts
         self.sub = vertices  # (K,) the vertex indices body() computes, None: all
         t = lambda a: torch.as_tensor(np.asarray(a, np.float64))
-        self.u = t(np.arcsin(np.clip(2 * params.phenotype - 1, -1, 1))).requires_grad_()
+        self.u = t(phenotype_angles(params.phenotype)).requires_grad_()
         self.pose = t(params.pose).clone().requires_grad_()
         self.rot = t(params.rotation).clone().requires_grad_()
         self.trans = t(params.translation).clone().requires_grad_()
@@ -450,7 +463,7 @@ def fit_correspondences(target: np.ndarray, weights: np.ndarray | None = None, o
             deadline.check("the Anny fit (global)")
             log(f"global {k}", prob.run(loss_on(wt), ["rot", "trans"], None, opts.iters[0]))
             with torch.no_grad():
-                prob.u.copy_(torch.as_tensor(np.arcsin(2 * phenotype_gauss_newton(prob.params(), target, w, opts, vertices=sub) - 1)))
+                prob.u.copy_(torch.as_tensor(phenotype_angles(phenotype_gauss_newton(prob.params(), target, w, opts, vertices=sub))))
             with torch.no_grad():
                 prob.pose.copy_(torch.as_tensor(procrustes_pose(prob.params(), target, w)))
     deadline.check("the Anny fit (limbs)")
