@@ -1,7 +1,7 @@
 """The hybrid on a fixed set of synthetic cases, V2V and seconds per case: the set used to judge a change
 to the hybrid (it is chaotic: a change is judged on many cases, not one).
 
-    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|depth|booth|sparse|scenes|fresh|meshes] [--seeds A,B] [--json OUT]
+    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|depth|booth|sparse|scenes|fresh|meshes|poses] [--seeds A,B] [--json OUT]
 
 Cases are :mod:`lvd_eval`'s (3 mm noise, any facing, 40k points): ``full``: the 9 held-out full scans
 (rest, everyday, wide; seeds 5000+) and the wide scans of the dev seeds 6000-6400 (15); ``single``: the
@@ -16,7 +16,8 @@ was tuned on them before); ``meshes``: 12 mesh scans (everyday and wide poses, s
 noise), remeshed as ``scenes``' (``mesh_detail`` 1, ~33k triangles) and as a dense scanner's mesh
 (``mesh_detail`` 3, ~530k triangles 1.4 mm across, under 3 mm noise: its faces' normals nearly random), first run in session 25;
 ``depth``: ``single``'s bodies, poses and views seen by a pinhole camera (a depth sensor) 2 m from the body's centre
-(``SynthOptions.camera_m``), first run in session 26.
+(``SynthOptions.camera_m``), first run in session 26; ``poses``: 15 full scans (40k points, 3 mm noise, any facing) of
+structured poses (``poses.STANCES``: T-pose, sitting, squat, arms up, walking; seeds 9500-9502), first run in session 27.
 """
 from __future__ import annotations
 
@@ -29,6 +30,7 @@ import numpy as np
 
 from lvd_eval import CASES
 from meshreg import metrics
+from meshreg.poses import STANCES
 from meshreg.prepare import UNIT_SCALE
 from meshreg.synth import SynthOptions, body_case
 
@@ -72,6 +74,9 @@ def case_list(which: str) -> list:
         base = SynthOptions(kind="mesh", noise_mm=3.0, yaw_deg=None)
         out += [(f"mesh_d{d}_w{w:g}", dataclasses.replace(base, mesh_detail=d, wideness=w), s)
                 for d in (1, 3) for w in (0.35, 0.8) for s in (7300, 7301, 7302)]
+    elif which == "poses":  # first run in session 27: structured poses (poses.STANCES), not the sampler's
+        base = SynthOptions(kind="points", n_points=40_000, noise_mm=3.0, yaw_deg=None)
+        out += [(f"stance_{st}", dataclasses.replace(base, stance=st), s) for st in STANCES for s in (9500, 9501, 9502)]
     else:
         raise SystemExit(f"unknown set {which}")
     return out

@@ -104,7 +104,7 @@ def test_hostile_options_and_side_files(tmp_path, rng):
 def test_synth_refuses_bad_options(tmp_path):
     """`meshreg synth` with too few points or a negative count or size: exit 2, one line, nothing written."""
     for extra in (["--points", "0"], ["--kind", "booth", "--points", "-5"], ["--stray", "-1"], ["--landmarks", "-2"],
-                  ["--noise-mm", "-1"], ["--noise-mm", "nan"], ["--offset", "-0.5"]):
+                  ["--noise-mm", "-1"], ["--noise-mm", "nan"], ["--offset", "-0.5"], ["--pose", "dancing"], ["--pose", "1.5"]):
         out = tmp_path / "out"
         rc, err = _cli(["synth", str(out)] + extra)
         assert rc == 2 and err.count("\n") == 1 and err.startswith("meshreg: error:"), (extra, rc, err)

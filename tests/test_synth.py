@@ -13,6 +13,40 @@ def test_pose_sampler_within_limits(rng):
     assert all(np.allclose(v, 0) for v in poses.sample_pose_angles(rng, 0.0).values())
 
 
+def test_stances_are_within_limits_and_what_they_say(anny):
+    """The structured poses keep the joint limits; the T-pose's upper arms are horizontal (elbow at the
+    shoulder's height), sitting puts the knees at the hips' height, arms up lifts the hands above the head."""
+    from meshreg import body
+
+    ph = np.full(6, 0.5)
+    for name in poses.STANCES:
+        assert poses.within_limits(poses.stance_angles(name, ph)), name
+    labels = body.bone_labels()
+    with pytest.raises(ValueError):
+        poses.stance_angles("dancing")
+
+    def heads(name):
+        from meshreg.anny_params import AnnyParams
+
+        case = synth.body_case(3, synth.SynthOptions(kind="points", n_points=2000, stance=name, random_phenotype=False))
+
+        pose = np.zeros((len(labels), 3))
+        for bone, rv in poses.stance_angles(name, ph).items():
+            pose[labels.index(bone)] = rv
+        params = AnnyParams(ph, pose, np.zeros(3), np.zeros(3))
+        np.testing.assert_allclose(params.vertices(canonical=True), case.gt, atol=1e-6)  # the scan's truth is that body
+        return params.joints(canonical=True)
+
+    j = heads("tpose")
+    for side in "LR":
+        up, low = j[labels.index("upperarm01." + side)], j[labels.index("lowerarm01." + side)]
+        assert abs(low[2] - up[2]) < 0.01, (side, up, low)
+    j = heads("sitting")
+    assert abs(j[labels.index("lowerleg01.L")][2] - j[labels.index("upperleg01.L")][2]) < 0.05
+    j = heads("arms_up")
+    assert j[labels.index("wrist.L")][2] > j[labels.index("head")][2]
+
+
 def test_body_case_gt_lies_on_scan(anny):
     from scipy.spatial import cKDTree
 

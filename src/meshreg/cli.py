@@ -117,7 +117,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("out_dir")
     s.add_argument("--family", default="body", choices=["body", "ellipsoid", "metaballs"])
     s.add_argument("--kind", default="points", choices=["points", "mesh", "partial", "booth"])
-    s.add_argument("--pose", default="rest", help="rest, everyday, wide, or a wideness in [0, 1]")
+    s.add_argument("--pose", default="rest",
+                   help="rest, everyday, wide, a wideness in [0, 1], or a stance: tpose, sitting, squat, arms_up, walking")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--points", type=int, default=60_000)
     s.add_argument("--noise-mm", type=float, default=2.0)
@@ -432,19 +433,23 @@ def _z_up(reg):
     return reg.vertices @ up_rotation(reg.info.get("up", "z")).T
 
 
-def _pose_wideness(text: str) -> float:
+def _pose_option(text: str) -> tuple[float, str]:
+    """``--pose`` of ``synth``: (the sampler's wideness, a stance of poses.STANCES or '')."""
     from meshreg.errors import MeshregError
+    from meshreg.poses import STANCES
 
     named = {"rest": 0.0, "everyday": 0.35, "wide": 0.8}
     if text in named:
-        return named[text]
+        return named[text], ""
+    if text in STANCES:
+        return 0.0, text
     try:
         w = float(text)
     except ValueError:
-        raise MeshregError(f"--pose must be rest, everyday, wide or a number in [0, 1]; got '{text}'") from None
+        raise MeshregError(f"--pose must be rest, everyday, wide, a number in [0, 1] or one of {', '.join(STANCES)}; got '{text}'") from None
     if not 0.0 <= w <= 1.0:
         raise MeshregError(f"--pose wideness must be in [0, 1]; got {w}")
-    return w
+    return w, ""
 
 
 def cmd_synth(args) -> int:
@@ -468,7 +473,8 @@ def cmd_synth(args) -> int:
     if args.kind == "mesh" and fmt in ("xyz", "npy", "txt"):
         raise MeshregError(f"--format {fmt} cannot hold a mesh; use ply, obj, off, stl or npz")
     if args.family == "body":
-        opts = synth.SynthOptions(kind=args.kind, n_points=args.points, wideness=_pose_wideness(args.pose),
+        wideness, stance = _pose_option(args.pose)
+        opts = synth.SynthOptions(kind=args.kind, n_points=args.points, wideness=wideness, stance=stance,
                                   noise_mm=args.noise_mm, yaw_deg=yaw, offset_m=args.offset, floor=args.floor,
                                   stray=args.stray, units=args.units, normals=not args.no_normals, n_landmarks=args.landmarks,
                                   mesh_detail=args.mesh_detail, camera_m=args.camera_m)

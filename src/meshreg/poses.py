@@ -53,6 +53,40 @@ def sample_pose_angles(rng: np.random.Generator, wideness: float = 0.5) -> dict:
     return out
 
 
+STANCES = ("tpose", "sitting", "squat", "arms_up", "walking")  # structured poses (not the sampler's), for held-out scans
+
+
+def stance_angles(name: str, phenotype=None) -> dict:
+    """{bone: (3,) radians} of a structured pose: ``tpose`` (upper arms horizontal, measured on this
+    phenotype's (6,) rest skeleton), ``sitting`` (hips and knees at 90 degrees, forearms raised 60),
+    ``squat`` (knees at 120 degrees, thighs apart, arms forward, the back bent), ``arms_up`` (both arms
+    raised sideways 100 degrees above Anny's rest, elbows bent 30) or ``walking`` (a stride, the arms
+    swinging against the legs)."""
+    d = np.deg2rad
+    out = {}
+    if name == "tpose":
+        from meshreg import body
+        from meshreg.anny_params import named_pose
+
+        rv, labels = named_pose("tpose", phenotype), body.bone_labels()
+        return {b: rv[labels.index(b)] for b in ("upperarm01.L", "upperarm01.R")}
+    for side, sign in (("L", 1.0), ("R", -1.0)):  # y and z mirror on the right side
+        if name == "sitting":
+            out.update({f"upperleg01.{side}": [d(-90), 0, 0], f"lowerleg01.{side}": [d(90), 0, 0], f"lowerarm01.{side}": [d(-60), 0, 0]})
+        elif name == "squat":
+            out.update({f"upperleg01.{side}": [d(-90), d(-25) * sign, 0], f"lowerleg01.{side}": [d(120), 0, 0],
+                        f"upperarm01.{side}": [d(-80), 0, 0], "spine02": [d(15), 0, 0]})
+        elif name == "arms_up":
+            out.update({f"upperarm01.{side}": [0, d(-100) * sign, 0], f"lowerarm01.{side}": [d(-30), 0, 0]})
+        elif name == "walking":
+            front = side == "L"
+            out.update({f"upperleg01.{side}": [d(-30 if front else 15), 0, 0], f"lowerleg01.{side}": [d(20 if front else 40), 0, 0],
+                        f"upperarm01.{side}": [d(25 if front else -30), 0, 0], f"lowerarm01.{side}": [d(-20 if front else -40), 0, 0]})
+        else:
+            raise ValueError(f"unknown stance '{name}'; choose one of {', '.join(STANCES)}")
+    return {b: np.array(v, np.float64) for b, v in out.items()}
+
+
 def angles_to_pose(angles: dict, bone_labels: list[str], dtype=torch.float64) -> torch.Tensor:
     """{bone: rotation vector (3,)} -> (1, J, 4, 4) local-ref transforms."""
     import roma

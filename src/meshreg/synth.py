@@ -48,6 +48,7 @@ class SynthOptions:
     n_landmarks: int = 0
     mesh_detail: int = 1  # kind "mesh": midpoint subdivisions after the simplification (each x4 the triangles)
     camera_m: float = 0.0  # kind "partial": 0, an orthographic camera; > 0, a pinhole camera (a depth sensor) this far from the body
+    stance: str = ""  # a structured pose of poses.STANCES instead of the sampler's; wideness > 0 adds a sampled pose to it
     landmark_noise_mm: float = 5.0
 
 
@@ -57,7 +58,9 @@ def body_case(seed: int, opts: SynthOptions, name: str | None = None) -> SynthCa
 
     rng = np.random.default_rng(seed)
     ph = rng.uniform(0.0, 1.0, size=(1, 6)) if opts.random_phenotype else np.full((1, 6), 0.5)
-    angles = poses.sample_pose_angles(rng, opts.wideness) if opts.wideness > 0 else {}
+    angles = poses.stance_angles(opts.stance, ph[0]) if opts.stance else {}
+    for bone, rv in (poses.sample_pose_angles(rng, opts.wideness) if opts.wideness > 0 else {}).items():
+        angles[bone] = angles.get(bone, 0.0) + rv
     pose = poses.angles_to_pose(angles, body.bone_labels()) if angles else None
     verts = body.pose_bodies(ph, pose)[0]  # (V, 3) metres, z up
     faces = body.faces()
