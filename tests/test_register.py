@@ -206,6 +206,25 @@ def test_fit_quality_flags_a_body_that_misses_the_scan(anny):
     assert "suspect" not in fit_quality(turned, case.scan.points, "mesh")
 
 
+def test_fit_quality_flags_a_body_nicp_laid_onto_the_scan(anny):
+    """A result on the scan's surface is still suspect when the hybrid's Anny body before NICP explained
+    a full scan poorly (``SUSPECT_BODY_MM``); the body's score counts only where the result is that
+    body on a full scan (not a single view's view_score, not NICP alone's win)."""
+    from meshreg.api import SUSPECT_BODY_MM, _body_score, fit_quality
+    from meshreg.synth import SynthOptions, body_case
+
+    case = body_case(3, SynthOptions(kind="points", wideness=0.3, yaw_deg=0.0, noise_mm=3.0, n_points=40_000))
+    on_surface = fit_quality(case.gt, case.scan.points, "anny")
+    good_body = fit_quality(case.gt, case.scan.points, "anny", 0.012)
+    bad_body = fit_quality(case.gt, case.scan.points, "anny", (SUSPECT_BODY_MM + 2.0) / 1000)
+    assert not on_surface["suspect"] and "body_score_mm" not in on_surface
+    assert not good_body["suspect"] and good_body["body_score_mm"] == 12.0, good_body
+    assert bad_body["suspect"] and bad_body["fit_score_mm"] == on_surface["fit_score_mm"], bad_body
+    full = {"scores_are": "fit_score", "hybrid_choice": "anny", "anny_body_score": 0.03}
+    assert _body_score(full) == 0.03
+    assert _body_score({**full, "scores_are": "view_score"}) is None and _body_score({**full, "hybrid_choice": "nicp"}) is None
+
+
 def test_fit_quality_means_the_same_on_a_sparse_scan(anny):
     """The report's fit_score less what sparse sampling adds (``sampling_excess``): the scan's own body
     scores within 1.5 mm at 2,000 points (random, or on a voxel grid) and at 40,000, where the raw

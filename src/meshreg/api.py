@@ -182,15 +182,25 @@ def _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings, pr
 SUSPECT_FIT_MM = 15.0  # Anny body: fit_score above this explains the scan poorly (3 mm noise: fits within 13 mm V2V scored 6-13, 40-460 mm off 16-56)
 
 
-def fit_quality(vertices: np.ndarray, points: np.ndarray, template_name: str) -> dict:
+SUSPECT_BODY_MM = 20.0  # the hybrid's Anny body (before NICP) on a full scan: its fit_score above this is suspect too (see fit_quality)
+
+
+def fit_quality(vertices: np.ndarray, points: np.ndarray, template_name: str, body_score: float | None = None) -> dict:
     """The report's ``fit_quality``: ``fit_score_mm`` (:func:`fit_score`, canonical mm, less what a
     scan sparser than ``SCORE_POINTS`` adds: :func:`sampling_excess`) and, on the Anny body template
     (the one it is calibrated for), ``suspect``: the fit explains the scan poorly. Without that
-    correction a perfect fit scored 18-20 mm on a 2,000-point scan (suspect) against 10-12 at 40,000."""
-    score = 1000.0 * (fit_score(vertices, points) - _scan_index(points)[1])
+    correction a perfect fit scored 18-20 mm on a 2,000-point scan (suspect) against 10-12 at 40,000.
+    ``body_score``: the hybrid's refined Anny body's raw fit_score (m) on a full scan, before NICP
+    brings it onto the surface; corrected alike (``body_score_mm``), above ``SUSPECT_BODY_MM`` the fit
+    is suspect too: NICP can lay a body that is wrong in places onto the scan (measured: fresh 8004,
+    254 mm off, scored 13.9 mm after NICP and 22.4 before it)."""
+    excess = _scan_index(points)[1]
+    score = 1000.0 * (fit_score(vertices, points) - excess)
     out = {"fit_score_mm": round(score, 2)}
+    if body_score is not None:
+        out["body_score_mm"] = round(1000.0 * (body_score - excess), 2)
     if template_name == "anny":
-        out["suspect"] = bool(score > SUSPECT_FIT_MM)
+        out["suspect"] = bool(score > SUSPECT_FIT_MM or out.get("body_score_mm", 0.0) > SUSPECT_BODY_MM)
     return out
 
 
@@ -286,9 +296,17 @@ def _finish(scan, frame, tmpl, target, verts_c, conf, match, method, history, ti
             "scan_points": int(target.n_raw),
             "removed_points": target.removed,
             "landmarks": 0 if lm is None else int(len(lm[0])),
-            "fit_quality": fit_quality(verts_c, target.points, tmpl.name),
+            "fit_quality": fit_quality(verts_c, target.points, tmpl.name, _body_score(align_info)),
         },
     )
+
+
+def _body_score(align_info: dict) -> float | None:
+    """The hybrid's Anny body's fit_score (m) where the result is that body brought onto a full scan
+    (``scores_are`` fit_score, ``hybrid_choice`` anny), else None."""
+    if align_info.get("scores_are") == "fit_score" and align_info.get("hybrid_choice") == "anny":
+        return align_info.get("anny_body_score")
+    return None
 
 
 def run_nicp(tmpl: Template, target, sim, opts, lm, progress=False, deadline=None):

@@ -226,7 +226,8 @@ def warn_if_suspect(reg) -> None:
     """One line on stderr when the fit explains the scan poorly (``info['fit_quality']``)."""
     q = reg.info.get("fit_quality", {})
     if q.get("suspect"):
-        print(f"warning: the fit explains the scan poorly (fit score {q['fit_score_mm']:.0f} mm; good fits score 6-13 mm):"
+        body = f", its body {q['body_score_mm']:.0f} mm before NICP" if "body_score_mm" in q else ""
+        print(f"warning: the fit explains the scan poorly (fit score {q['fit_score_mm']:.0f} mm{body}; good fits score 6-13 mm):"
               " the pose is probably wrong in places; check the overlay (--png/--html)", file=sys.stderr)
 
 
