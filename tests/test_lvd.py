@@ -173,7 +173,7 @@ def test_suspect_full_scan_gets_a_second_opinion(monkeypatch):
     from meshreg.synth import SynthOptions, body_case
 
     quality, calls = api.fit_quality, []
-    monkeypatch.setattr(api, "fit_quality", lambda v, p, n: {**quality(v, p, n), "suspect": not calls.append(1) and len(calls) == 1})
+    monkeypatch.setattr(api, "fit_quality", lambda v, p, n, *body: {**quality(v, p, n, *body), "suspect": not calls.append(1) and len(calls) == 1})
     predict, lvd_runs = infer.predict, []
     monkeypatch.setattr(infer, "predict", lambda *a, **k: lvd_runs.append(1) or predict(*a, **k))
     reg = register(body_case(78, SynthOptions(kind="points", n_points=20_000)).scan)
