@@ -62,28 +62,25 @@ def stance_angles(name: str, phenotype=None) -> dict:
     ``squat`` (knees at 120 degrees, thighs apart, arms forward, the back bent), ``arms_up`` (both arms
     raised sideways 100 degrees above Anny's rest, elbows bent 30) or ``walking`` (a stride, the arms
     swinging against the legs)."""
-    d = np.deg2rad
-    out = {}
+    if name not in STANCES:
+        raise ValueError(f"unknown stance '{name}'; choose one of {', '.join(STANCES)}")
     if name == "tpose":
         from meshreg import body
         from meshreg.anny_params import named_pose
 
         rv, labels = named_pose("tpose", phenotype), body.bone_labels()
         return {b: rv[labels.index(b)] for b in ("upperarm01.L", "upperarm01.R")}
+    d = np.deg2rad
+    out = {"spine02": [d(15), 0, 0]} if name == "squat" else {}
     for side, sign in (("L", 1.0), ("R", -1.0)):  # y and z mirror on the right side
-        if name == "sitting":
-            out.update({f"upperleg01.{side}": [d(-90), 0, 0], f"lowerleg01.{side}": [d(90), 0, 0], f"lowerarm01.{side}": [d(-60), 0, 0]})
-        elif name == "squat":
-            out.update({f"upperleg01.{side}": [d(-90), d(-25) * sign, 0], f"lowerleg01.{side}": [d(120), 0, 0],
-                        f"upperarm01.{side}": [d(-80), 0, 0], "spine02": [d(15), 0, 0]})
-        elif name == "arms_up":
-            out.update({f"upperarm01.{side}": [0, d(-100) * sign, 0], f"lowerarm01.{side}": [d(-30), 0, 0]})
-        elif name == "walking":
-            front = side == "L"
-            out.update({f"upperleg01.{side}": [d(-30 if front else 15), 0, 0], f"lowerleg01.{side}": [d(20 if front else 40), 0, 0],
-                        f"upperarm01.{side}": [d(25 if front else -30), 0, 0], f"lowerarm01.{side}": [d(-20 if front else -40), 0, 0]})
-        else:
-            raise ValueError(f"unknown stance '{name}'; choose one of {', '.join(STANCES)}")
+        front = side == "L"  # walking: the left leg forward
+        out.update({
+            "sitting": {f"upperleg01.{side}": [d(-90), 0, 0], f"lowerleg01.{side}": [d(90), 0, 0], f"lowerarm01.{side}": [d(-60), 0, 0]},
+            "squat": {f"upperleg01.{side}": [d(-90), d(-25) * sign, 0], f"lowerleg01.{side}": [d(120), 0, 0], f"upperarm01.{side}": [d(-80), 0, 0]},
+            "arms_up": {f"upperarm01.{side}": [0, d(-100) * sign, 0], f"lowerarm01.{side}": [d(-30), 0, 0]},
+            "walking": {f"upperleg01.{side}": [d(-30 if front else 15), 0, 0], f"lowerleg01.{side}": [d(20 if front else 40), 0, 0],
+                        f"upperarm01.{side}": [d(25 if front else -30), 0, 0], f"lowerarm01.{side}": [d(-20 if front else -40), 0, 0]},
+        }[name])
     return {b: np.array(v, np.float64) for b, v in out.items()}
 
 

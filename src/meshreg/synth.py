@@ -59,8 +59,9 @@ def body_case(seed: int, opts: SynthOptions, name: str | None = None) -> SynthCa
     rng = np.random.default_rng(seed)
     ph = rng.uniform(0.0, 1.0, size=(1, 6)) if opts.random_phenotype else np.full((1, 6), 0.5)
     angles = poses.stance_angles(opts.stance, ph[0]) if opts.stance else {}
-    for bone, rv in (poses.sample_pose_angles(rng, opts.wideness) if opts.wideness > 0 else {}).items():
-        angles[bone] = angles.get(bone, 0.0) + rv
+    if opts.wideness > 0:  # the sampler's pose, added to the stance's
+        for bone, rv in poses.sample_pose_angles(rng, opts.wideness).items():
+            angles[bone] = angles.get(bone, 0.0) + rv
     pose = poses.angles_to_pose(angles, body.bone_labels()) if angles else None
     verts = body.pose_bodies(ph, pose)[0]  # (V, 3) metres, z up
     faces = body.faces()
