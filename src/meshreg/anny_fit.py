@@ -29,6 +29,7 @@ from scipy.spatial import cKDTree
 
 from meshreg.anny_params import AnnyParams, forward
 from meshreg.errors import Deadline
+from meshreg.lbfgs import LBFGS
 
 
 @dataclasses.dataclass
@@ -200,13 +201,12 @@ class _Problem:
             with torch.no_grad():
                 for k in variables:  # the variables as they stand (the leaves L-BFGS holds are reused)
                     leaves[k].copy_(getattr(self, k).detach() / scale[k] if k in scale else getattr(self, k).detach())
-            state = opt.state[opt.param_groups[0]["params"][0]]  # L-BFGS keeps its state on the first parameter
-            if "d" in state:  # a zero last step: the first iteration forms no curvature pair across the change
-                state["d"] = torch.zeros_like(state["d"])
+            if "d" in opt.state:  # a zero last step: the first iteration forms no curvature pair across the change
+                opt.state["d"] = torch.zeros_like(opt.state["d"])
         else:
             leaves = {k: (getattr(self, k).detach() / scale[k]).requires_grad_() if k in scale else getattr(self, k) for k in variables}
-            opt = torch.optim.LBFGS([leaves[k] for k in variables], lr=1.0, max_iter=iters, history_size=20,
-                                    line_search_fn="strong_wolfe", tolerance_grad=1e-10, tolerance_change=1e-13)
+            opt = LBFGS([leaves[k] for k in variables], lr=1.0, max_iter=iters, history_size=20,
+                        tolerance_grad=1e-10, tolerance_change=1e-13)  # strong-Wolfe line search
         self._kept = (key, leaves, opt) if keep else None
         rest, linear = None, None
         if "u" not in variables:  # the phenotype is held: its rest model once
@@ -247,10 +247,10 @@ PRECONDITION_FLOOR = 0.03  # m^2, added to each Gauss-Newton diagonal of _Proble
 def _down_pairs() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each vertex's skinning weight on each bone and every bone below it, where above 1e-4:
     (vertex indices (P,), bone indices (P,), weights (P,)), ~150k pairs."""
-    from meshreg import body
+    from meshreg.anny_data import anny_data
 
     down = _bone_weights().copy()  # (V, J)
-    parents = list(body.anny_model().bone_parents)
+    parents = list(anny_data().bone_parents)
     for j in range(len(parents) - 1, 0, -1):  # parents come before their children: sum upward
         if parents[j] >= 0:
             down[:, parents[j]] += down[:, j]
@@ -275,10 +275,10 @@ AGES, HEIGHTS = (0.1, 0.35, 0.65, 1.0), (0.0, 0.5, 1.0)
 def initial_params(target: np.ndarray, weights: np.ndarray, frame: dict | None = None) -> AnnyParams:
     """The best start over an (age, height) grid: each candidate placed by a rigid Procrustes of
     its hips and posed by :func:`procrustes_pose`, scored by the robust mean distance."""
-    from meshreg import body
+    from meshreg.anny_params import rest_bodies
 
     grid = np.array([[0.5, a, 0.5, 0.5, h, 0.5] for a in AGES for h in HEIGHTS])
-    rest_all = body.pose_bodies(grid)
+    rest_all = rest_bodies(grid)
     best = None
     for ph, rest in zip(grid, rest_all):
         params = _place(AnnyParams.neutral(), rest, target, weights)
@@ -297,10 +297,9 @@ def initial_params(target: np.ndarray, weights: np.ndarray, frame: dict | None =
 def _place(params: AnnyParams, rest: np.ndarray, target: np.ndarray, weights: np.ndarray) -> AnnyParams:
     """Placement from a rigid Procrustes of the rest body's (V, 3) hips (the bones no pose moves
     relative to the root) onto the target's."""
-    import roma
-
     from meshreg import body
     from meshreg.align import umeyama
+    from meshreg.rotations import rotmat_to_rotvec
 
     labels = body.bone_labels()
     hips = [labels.index(b) for b in ("root", "pelvis.L", "pelvis.R", "spine05") if b in labels]
@@ -308,7 +307,7 @@ def _place(params: AnnyParams, rest: np.ndarray, target: np.ndarray, weights: np
     if core.sum() < 20:
         core = weights > 0.05
     sim = umeyama(rest[core], target[core], weights[core], with_scale=False)
-    params.rotation = roma.rotmat_to_rotvec(torch.as_tensor(sim.rotation)).numpy()
+    params.rotation = rotmat_to_rotvec(torch.as_tensor(sim.rotation)).numpy()
     params.translation = np.asarray(sim.translation, np.float64)
     params.pose = np.zeros_like(params.pose)
     return params
@@ -321,12 +320,12 @@ def procrustes_pose(params: AnnyParams, target: np.ndarray, weights: np.ndarray,
     fit of its skinned vertices' rest positions to the target's; bones with under 3 vertices'
     worth of weight keep their parent's rotation. The placement and phenotype are kept.
     """
-    import roma
-
-    from meshreg import body
+    from meshreg.anny_data import anny_data
     from meshreg.anny_params import rest_model
+    from meshreg.kinematics import local_ref_rotations
+    from meshreg.rotations import rotmat_to_rotvec, rotvec_to_rotmat
 
-    m = body.anny_model()
+    parents = anny_data().bone_parents
     with torch.no_grad():
         out = rest_model(torch.as_tensor(params.phenotype, dtype=torch.float64)[None])
     rest_poses = out["rest_bone_poses"][0].numpy()
@@ -338,12 +337,12 @@ def procrustes_pose(params: AnnyParams, target: np.ndarray, weights: np.ndarray,
     max_angle = np.where(np.isfinite(lo).all(1), np.maximum(np.abs(lo), np.abs(hi)).max(1, initial=0) + np.deg2rad(25),
                          np.deg2rad(60))
     place = np.eye(4)
-    place[:3, :3] = roma.rotvec_to_rotmat(torch.as_tensor(params.rotation)).numpy()
+    place[:3, :3] = rotvec_to_rotmat(torch.as_tensor(params.rotation)).numpy()
     place[:3, 3] = params.translation
     delta = np.zeros((len(heads), 4, 4))
     delta[0] = place @ np.linalg.inv(rest_poses[0])  # the root's skinning transform
     for j in range(1, len(heads)):
-        p = m.bone_parents[j]
+        p = parents[j]
         head = delta[p, :3, :3] @ heads[j] + delta[p, :3, 3]
         sel, bw = per_bone[j]
         w = bw * weights[sel]
@@ -356,10 +355,7 @@ def procrustes_pose(params: AnnyParams, target: np.ndarray, weights: np.ndarray,
             if local < max_angle[j]:  # a flipped Kabsch solution (few or flat vertices) is refused
                 rot = cand
         delta[j, :3, :3], delta[j, :3, 3], delta[j, 3, 3] = rot, head - rot @ heads[j], 1.0
-    bone_poses = delta @ rest_poses
-    local = m.get_pose_parameterization({"rest_bone_poses": out["rest_bone_poses"],
-                                         "bone_poses": torch.as_tensor(bone_poses)[None]}, "local-ref")[0]
-    pose = roma.rotmat_to_rotvec(local[:, :3, :3]).numpy()
+    pose = rotmat_to_rotvec(torch.as_tensor(local_ref_rotations(delta @ rest_poses))).numpy()
     pose[0] = 0.0
     return pose
 

@@ -50,10 +50,10 @@ class AnnyParams:
 
     @classmethod
     def neutral(cls) -> "AnnyParams":
-        from meshreg import body
+        from meshreg.anny_data import anny_data
 
-        m = body.anny_model()
-        return cls(np.full(len(m.phenotype_labels), 0.5), np.zeros((m.bone_count, 3)), np.zeros(3), np.zeros(3))
+        d = anny_data()
+        return cls(np.full(len(d.phenotype_labels), 0.5), np.zeros((d.bone_count, 3)), np.zeros(3), np.zeros(3))
 
     # ---- the body -------------------------------------------------------------------------
     def vertices(self, canonical: bool = False, with_offsets: bool = True) -> np.ndarray:
@@ -111,9 +111,9 @@ class AnnyParams:
 
     # ---- JSON -----------------------------------------------------------------------------
     def to_dict(self) -> dict:
-        from meshreg import body
+        from meshreg.anny_data import anny_data
 
-        m = body.anny_model()
+        m = anny_data()
         d = {
             "format": FORMAT,
             "version": 1,
@@ -131,8 +131,9 @@ class AnnyParams:
     @classmethod
     def from_dict(cls, d: dict) -> "AnnyParams":
         from meshreg import body
+        from meshreg.anny_data import anny_data
 
-        m = body.anny_model()
+        m = anny_data()
         try:
             if d.get("format") != FORMAT:
                 raise ValueError(f"not a {FORMAT} file")
@@ -216,16 +217,17 @@ def rest_model(phenotype, vertices: np.ndarray | None = None) -> dict:
     from :class:`_RestBones`.
     """
     from meshreg import body
+    from meshreg.anny_data import anny_data
 
-    m = body.anny_model()
-    if m.bone_orientation != "cached" or m.rest_orientation_refiner is not None or m.extrapolate_phenotypes:  # not Anny 0.6.2's default: Anny's own
+    if not anny_data().default_rest:  # not Anny 0.6.2's default rest model: Anny's own
+        m = body.anny_model()
         _, ph, lc, fa = m.get_tensor_inputs(None, phenotype.to(m.dtype), None, None)
         out = m.get_rest_model(m._get_phenotype_blendshape_coefficients(ph, lc, fa))
         if vertices is not None:
             out = {**out, "rest_vertices": out["rest_vertices"][:, torch.as_tensor(vertices)]}
         return out
     key = b"" if vertices is None else np.asarray(vertices, np.int64).tobytes()  # Anny's "cached" bone orientation (0.6.2)
-    coeffs, rest_v = _RestShape.apply(phenotype.to(m.dtype), key)
+    coeffs, rest_v = _RestShape.apply(phenotype.to(torch.float64), key)
     poses = _RestBones.apply(coeffs)
     return {"rest_vertices": rest_v, "rest_bone_heads": poses[..., :3, 3], "rest_bone_poses": poses}
 
@@ -298,10 +300,9 @@ def _cell_weights(p: np.ndarray) -> tuple:
 def _anchors() -> tuple:
     """Each phenotype's interpolation anchors (numpy, increasing), in the model's phenotype order,
     and their range: (anchors, first (6,), last (6,))."""
-    from meshreg import body
+    from meshreg.anny_data import anny_data
 
-    m = body.anny_model()
-    anchors = tuple(m.anchors[label].numpy().copy() for label in m.phenotype_labels)
+    anchors = anny_data().anchors
     return anchors, np.array([a[0] for a in anchors]), np.array([a[-1] for a in anchors])
 
 
@@ -310,18 +311,13 @@ def _cell(seg: tuple) -> dict:
     """The polynomial of Anny's blendshape coefficients in one cell (per phenotype, the index of the
     anchor ending its segment): the cell's corner ``lo`` (6,) and ``width`` (6,), the
     subsets ``sets`` (S, 6) of phenotypes with a non-zero term and their terms ``coeffs`` (S, C), from
-    Anny's coefficients at the cell's 64 corners by inclusion-exclusion (exact to rounding)."""
-    from meshreg import body
+    Anny's coefficients at the cell's 64 corners (:mod:`meshreg.anny_data`) by inclusion-exclusion (exact to rounding)."""
+    from meshreg.anny_data import anny_data, cell_corners
 
-    m = body.anny_model()
-    anchors = _anchors()[0]
-    lo = np.array([a[s - 1] for a, s in zip(anchors, seg)])
-    width = np.array([a[s] - a[s - 1] for a, s in zip(anchors, seg)])
+    lo, width, _ = cell_corners(_anchors()[0], seg)
     n = len(seg)
     bits = np.array(list(itertools.product((0, 1), repeat=n)), dtype=bool)  # (64, 6), the first phenotype slowest
-    with torch.no_grad():
-        _, ph, lc, fa = m.get_tensor_inputs(None, torch.from_numpy(lo + bits * width).to(m.dtype), None, None)
-        terms = m._get_phenotype_blendshape_coefficients(ph, lc, fa).numpy().reshape((2,) * n + (-1,))
+    terms = anny_data().corner_coefficients(seg).reshape((2,) * n + (-1,))
     for axis in range(n):  # Moebius transform: the term of S is the alternating sum over its subsets' corners
         lower, upper = np.split(terms, 2, axis)
         terms = np.concatenate([lower, upper - lower], axis)
@@ -389,13 +385,13 @@ class _RestBones(torch.autograd.Function):
 def _bone_blendshapes() -> dict:
     """Anny's bone heads (J * 3,) and orientation matrices (J * 9,) at the template and their
     blendshapes (C, J * 3), (C, J * 9), as numpy arrays."""
-    from meshreg import body
+    from meshreg.anny_data import anny_data
 
-    m = body.anny_model()
+    m = anny_data()
     n_c = m.bone_heads_blendshapes.shape[0]
-    return {"heads": m.template_bone_heads.numpy().reshape(-1), "head_shapes": m.bone_heads_blendshapes.numpy().reshape(n_c, -1),
-            "orient": m.bone_template_orientation_matrices.numpy().reshape(-1),
-            "orient_shapes": m.bone_orientation_blendshapes.numpy().reshape(n_c, -1), "root_identity": bool(m.root_identity_orientation)}
+    return {"heads": m.template_bone_heads.reshape(-1), "head_shapes": m.bone_heads_blendshapes.reshape(n_c, -1),
+            "orient": m.bone_template_orientation_matrices.reshape(-1),
+            "orient_shapes": m.bone_orientation_blendshapes.reshape(n_c, -1), "root_identity": m.root_identity_orientation}
 
 
 def rest_jacobian(phenotype0: torch.Tensor, h: float = 1e-4) -> tuple:
@@ -436,15 +432,23 @@ def forward(phenotype, pose, rotation, translation, offsets=None, rest: dict | N
     indices (K,) to compute alone (offsets (B, K, 3) then); returns (B, K, 3), the same as the full
     body's rows.
     """
-    from meshreg import body
-
-    m = body.anny_model()
     rest = rest_model(phenotype, vertices) if rest is None else rest
     rest_v = rest["rest_vertices"]
     if offsets is not None:
-        rest_v = rest_v + offsets.to(m.dtype)
+        rest_v = rest_v + offsets.to(torch.float64)
     transforms, _ = _bone_transforms(pose, rotation, translation, rest)
     return blend_skinning(rest_v, transforms, vertices)
+
+
+def rest_bodies(phenotypes: np.ndarray) -> np.ndarray:
+    """(B, V, 3) the bodies of phenotypes (B, 6) in the rest pose, in metres: :func:`forward` with
+    every rotation at zero (Anny's own forward pass gives the same to 4e-15)."""
+    from meshreg.anny_data import anny_data
+
+    ph = torch.as_tensor(np.asarray(phenotypes, np.float64))
+    zeros = torch.zeros((len(ph), anny_data().bone_count, 3), dtype=torch.float64)
+    with torch.no_grad():
+        return forward(ph, zeros, zeros[:, 0], zeros[:, 0]).numpy()
 
 
 def posed_joints(phenotype, pose, rotation, translation, rest: dict | None = None) -> torch.Tensor:
@@ -467,9 +471,9 @@ def _bone_transforms(pose, rotation, translation, rest: dict) -> tuple[torch.Ten
 def _subset(key: bytes) -> dict:
     """Anny's template (K, 3) and blendshapes (C, K * 3) restricted to the vertex indices packed in
     ``key`` (int64 bytes; empty: all, Anny's own arrays), cached."""
-    from meshreg import body
+    from meshreg.anny_data import anny_data
 
-    m = body.anny_model()
+    m = anny_data()
     if not key:
         return {"template": m.template_vertices, "blendshapes": m.blendshapes.reshape(m.blendshapes.shape[0], -1)}
     idx = torch.as_tensor(np.frombuffer(key, np.int64).copy())
@@ -478,24 +482,19 @@ def _subset(key: bytes) -> dict:
 
 def pose_matrices(pose, rotation, translation) -> torch.Tensor:
     """(B, J, 3), (B, 3), (B, 3) -> (B, J, 4, 4) Anny local-ref transforms, the placement in the root's slot."""
-    import roma
+    from meshreg.rotations import rotvec_to_rotmat
 
-    from meshreg import body
-
-    m = body.anny_model()
+    f64 = torch.float64
     b = pose.shape[0]
-    rot = roma.rotvec_to_rotmat(pose.to(m.dtype))  # (B, J, 3, 3)
-    glob = roma.rotvec_to_rotmat(rotation.to(m.dtype))  # (B, 3, 3)
+    rot = rotvec_to_rotmat(pose.to(f64))  # (B, J, 3, 3)
+    glob = rotvec_to_rotmat(rotation.to(f64))  # (B, 3, 3)
     top = torch.cat([torch.cat([glob[:, None], rot[:, 1:]], 1),
-                     torch.cat([translation.to(m.dtype)[:, None], torch.zeros_like(pose[:, 1:], dtype=m.dtype)], 1)[..., None]], -1)
-    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=m.dtype).expand(b, pose.shape[1], 1, 4)
+                     torch.cat([translation.to(f64)[:, None], torch.zeros_like(pose[:, 1:], dtype=f64)], 1)[..., None]], -1)
+    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=f64).expand(b, pose.shape[1], 1, 4)
     return torch.cat([top, bottom], -2)
 
 
 def _anny_version() -> str:
-    try:
-        import importlib.metadata
+    from meshreg.anny_data import _anny_version as version
 
-        return importlib.metadata.version("anny")
-    except Exception:
-        return "unknown"
+    return version()

@@ -20,7 +20,9 @@ PART_NAMES = ("head", "torso", "arms", "hands", "legs", "feet")
 
 @functools.lru_cache(maxsize=1)
 def anny_model():
-    """The default Anny model (13,718 vertices), float64, CPU. First call ~45-85 s, then < 1 s."""
+    """The default Anny model (13,718 vertices), float64, CPU. First call ~45-85 s, then < 1 s. A
+    registration reads its constants from :func:`meshreg.anny_data.anny_data` instead (no import of
+    anny); its forward pass makes the synthetic scans and their ground truth."""
     with _quiet():
         import anny
 
@@ -56,17 +58,26 @@ def _quiet():
 
 def faces() -> np.ndarray:
     """(F, 3) int64 triangles of Anny's default topology."""
-    return anny_model().faces.numpy().astype(np.int64)
+    from meshreg.anny_data import anny_data
+
+    return anny_data().faces.copy()
 
 
 def bone_labels() -> list[str]:
-    return list(anny_model().bone_labels)
+    from meshreg.anny_data import anny_data
+
+    return list(anny_data().bone_labels)
+
+
+def phenotype_labels() -> list[str]:
+    from meshreg.anny_data import anny_data
+
+    return list(anny_data().phenotype_labels)
 
 
 def identity_pose(batch: int = 1) -> torch.Tensor:
     """(B, J, 4, 4) identity local transforms (rest pose)."""
-    m = anny_model()
-    return torch.eye(4, dtype=m.dtype)[None, None].repeat(batch, m.bone_count, 1, 1)
+    return torch.eye(4, dtype=torch.float64)[None, None].repeat(batch, len(bone_labels()), 1, 1)
 
 
 def pose_bodies(phenotypes: np.ndarray | None = None, poses: torch.Tensor | None = None) -> np.ndarray:
@@ -84,22 +95,26 @@ def pose_bodies(phenotypes: np.ndarray | None = None, poses: torch.Tensor | None
 
 @functools.lru_cache(maxsize=1)
 def rest_vertices() -> np.ndarray:
-    """(V, 3) mean phenotype (all 0.5), rest pose."""
-    return pose_bodies()[0]
+    """(V, 3) mean phenotype (all 0.5), rest pose (by :func:`meshreg.anny_params.rest_bodies`)."""
+    from meshreg.anny_params import rest_bodies
+
+    return rest_bodies(np.full((1, 6), 0.5))[0]
 
 
 @functools.lru_cache(maxsize=1)
 def dominant_bones() -> np.ndarray:
     """(V,) index into bone_labels() of each vertex's largest skinning weight."""
-    m = anny_model()
-    idx, w = m.vertex_bone_indices.numpy(), m.vertex_bone_weights.numpy()
+    from meshreg.anny_data import anny_data
+
+    d = anny_data()
+    idx, w = d.vertex_bone_indices, d.vertex_bone_weights
     return idx[np.arange(len(idx)), np.argmax(w, axis=1)]
 
 
 @functools.lru_cache(maxsize=1)
 def vertex_parts() -> np.ndarray:
     """(V,) int index into PART_NAMES, from each vertex's dominant bone."""
-    labels = anny_model().bone_labels
+    labels = bone_labels()
     dominant = dominant_bones()
 
     def part_of(name: str) -> int:
@@ -144,7 +159,7 @@ def hand_subset(side: str = "R") -> tuple[np.ndarray, np.ndarray]:
     Vertices whose dominant bone is the wrist, a metacarpal or a finger of that side, and the
     faces with all three corners among them (one connected piece, open at the wrist).
     """
-    labels = anny_model().bone_labels
+    labels = bone_labels()
     dominant = dominant_bones()
     hand_bones = [i for i, n in enumerate(labels) if n.endswith("." + side) and n.startswith(("wrist", "finger", "metacarpal"))]
     keep = np.isin(dominant, hand_bones)

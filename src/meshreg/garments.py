@@ -94,10 +94,10 @@ def with_pose(params, pose):
     """A copy of AnnyParams with the bones' rotations of Anny pose matrices (1, J, 4, 4); the root stays."""
     import copy
 
-    import roma
+    from meshreg.rotations import rotmat_to_rotvec
 
     out = copy.deepcopy(params)
-    out.pose = roma.rotmat_to_rotvec(pose[0, :, :3, :3]).numpy()
+    out.pose = rotmat_to_rotvec(pose[0, :, :3, :3]).numpy()
     out.pose[0] = 0.0
     return out
 

@@ -20,7 +20,7 @@ FINGER_JOINTS = [f"finger{f}-{j}.R" for f in range(1, 6) for j in (1, 2, 3)]
 @functools.lru_cache(maxsize=1)
 def curl_axes() -> dict:
     """{finger bone: unit axis (3,)} about which a positive angle bends it toward the palm (rest pose)."""
-    import roma
+    from meshreg.rotations import rotvec_to_rotmat
 
     m = body.anny_model()
     labels = m.bone_labels
@@ -39,7 +39,7 @@ def curl_axes() -> dict:
         d = tip - head
         a = np.cross(d, n)
         a /= np.linalg.norm(a)
-        moved = head + roma.rotvec_to_rotmat(torch.as_tensor(a * 0.5)).numpy() @ d
+        moved = head + rotvec_to_rotmat(torch.as_tensor(a * 0.5)).numpy() @ d
         axes[b] = -a if np.linalg.norm(moved - centre) > np.linalg.norm(tip - centre) else a  # toward the hand's centre
     return axes
 

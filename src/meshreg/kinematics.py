@@ -19,27 +19,27 @@ import functools
 import numpy as np
 import torch
 
-SMALL_ANGLE = 1e-6  # radians: below this roma's rotation vector map is first order (R = I + [theta]x), so is its derivative here
+from meshreg.rotations import SMALL_ANGLE  # radians: below this the rotation vector map is first order (R = I + [theta]x), so is its derivative here
 
 
 @functools.lru_cache(maxsize=1)
 def _chain() -> dict:
     """The model's constants: parents (J,), reference orientations (J, 3, 3), the depth levels
     as (bone indices, their parents), root excluded."""
-    from meshreg import body
+    from meshreg.anny_data import anny_data
 
-    m = body.anny_model()
-    _, order, _, parent = (t.numpy() for t in m.kinematic_chain_indices)
-    levels = [(order[a:b], parent[order[a:b]]) for a, b in m.kinematic_chain_levels[1:]]
-    return {"parent": parent, "U": m.reference_bone_orientations.numpy().astype(np.float64), "levels": levels}
+    d = anny_data()
+    order, parent = d.chain_order, d.chain_parent
+    levels = [(order[a:b], parent[order[a:b]]) for a, b in d.chain_levels[1:]]
+    return {"parent": parent, "U": d.reference_bone_orientations, "levels": levels}
 
 
 def _rotvec_to_rotmat(theta: np.ndarray) -> np.ndarray:
-    """(..., 3) -> (..., 3, 3), as ``roma.rotvec_to_rotmat`` (Rodrigues; first order below SMALL_ANGLE)."""
-    import roma
+    """(..., 3) -> (..., 3, 3) (:func:`meshreg.rotations.rotvec_to_rotmat`: Rodrigues; first order below SMALL_ANGLE)."""
+    from meshreg.rotations import rotvec_to_rotmat
 
     with torch.no_grad():
-        return roma.rotvec_to_rotmat(torch.as_tensor(theta)).numpy()
+        return rotvec_to_rotmat(torch.as_tensor(theta)).numpy()
 
 
 def _rotvec_grad(theta: np.ndarray, rot: np.ndarray, g_rot: np.ndarray) -> np.ndarray:
@@ -145,6 +145,18 @@ def _backward(f: dict, pose: np.ndarray, rotation: np.ndarray, gT: np.ndarray | 
     g_rest = np.zeros((b, n_j, 4, 4))
     g_rest[..., :3, :3], g_rest[..., :3, 3] = gR, gh
     return g_pose, g_theta[:, 0], g_translation, g_rest
+
+
+def local_ref_rotations(bone_poses: np.ndarray) -> np.ndarray:
+    """The chain inverted: posed bone poses (..., J, 4, 4) -> the local-ref rotations D (..., J, 3, 3)
+    that put them there, D_c = U_p W^R_p^T W^R_c U_c^T and D_0 = U_0 W^R_0 U_0^T (the placement's
+    rotation). Anny's ``get_pose_parameterization(..., "local-ref")`` rotations, to rounding."""
+    c = _chain()
+    par, U = c["parent"], c["U"]
+    WR = np.asarray(bone_poses, np.float64)[..., :3, :3]
+    D = U[par] @ np.swapaxes(WR[..., par, :, :], -1, -2) @ WR @ np.swapaxes(U, -1, -2)
+    D[..., 0, :, :] = U[0] @ WR[..., 0, :, :] @ U[0].T
+    return D
 
 
 class _Kinematics(torch.autograd.Function):

@@ -86,12 +86,12 @@ def stance_angles(name: str, phenotype=None) -> dict:
 
 def angles_to_pose(angles: dict, bone_labels: list[str], dtype=torch.float64) -> torch.Tensor:
     """{bone: rotation vector (3,)} -> (1, J, 4, 4) local-ref transforms."""
-    import roma
+    from meshreg.rotations import rotvec_to_rotmat
 
     pose = torch.eye(4, dtype=dtype)[None].repeat(len(bone_labels), 1, 1)
     for bone, rv in angles.items():
         if bone in bone_labels:
-            pose[bone_labels.index(bone), :3, :3] = roma.rotvec_to_rotmat(torch.as_tensor(rv, dtype=dtype))
+            pose[bone_labels.index(bone), :3, :3] = rotvec_to_rotmat(torch.as_tensor(rv, dtype=dtype))
     return pose[None]
 
 

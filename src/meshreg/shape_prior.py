@@ -77,7 +77,7 @@ def fit_phenotype(target_points: np.ndarray, target_normals: np.ndarray, sim: Si
         ph = np.clip(ph + np.clip(delta, -max_step, max_step), 0.0, 1.0)
     _, ph, sim = best
     verts = body.pose_bodies(ph[None], pose)[0]
-    labels = list(body.anny_model().phenotype_labels)
+    labels = body.phenotype_labels()
     return verts, sim, {"phenotype": dict(zip(labels, ph.round(4).tolist())), "history": history}
 
 

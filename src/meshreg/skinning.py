@@ -22,11 +22,11 @@ import torch
 @functools.lru_cache(maxsize=1)
 def body_weights() -> np.ndarray:
     """(V, J) Anny's dense per-vertex bone weights (rows sum to 1; cached, do not modify)."""
-    from meshreg import body
+    from meshreg.anny_data import anny_data
 
-    m = body.anny_model()
-    idx, w = m.vertex_bone_indices.numpy(), m.vertex_bone_weights.numpy()
-    dense = np.zeros((len(idx), m.bone_count))
+    d = anny_data()
+    idx, w = d.vertex_bone_indices, d.vertex_bone_weights
+    dense = np.zeros((len(idx), d.bone_count))
     np.add.at(dense, (np.repeat(np.arange(len(idx)), idx.shape[1]), idx.ravel()), w.ravel())
     return dense
 
@@ -39,13 +39,12 @@ def transfer_weights(face_ids: np.ndarray, bary: np.ndarray, body_faces: np.ndar
 
 def bone_transforms(params) -> np.ndarray:
     """(J, 4, 4) Anny's bone transforms (rest space -> posed, canonical metres) for AnnyParams."""
-    from meshreg import body
-    from meshreg.anny_params import pose_matrices, rest_model
+    from meshreg.anny_params import rest_model
+    from meshreg.kinematics import bone_transforms as chain
 
-    m = body.anny_model()
     ph, pose, rot, tr, _ = params.tensors(with_offsets=False)
-    with torch.no_grad(), body._quiet():
-        transforms, _ = m.get_bone_transforms(pose_matrices(pose, rot, tr), rest_model(ph)["rest_bone_poses"])
+    with torch.no_grad():
+        transforms, _ = chain(pose, rot, tr, rest_model(ph)["rest_bone_poses"])
     return transforms[0].numpy()
 
 

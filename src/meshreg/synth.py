@@ -87,7 +87,7 @@ def body_case(seed: int, opts: SynthOptions, name: str | None = None) -> SynthCa
     scan = Scan(points=pts * scale, normals=None if (nrm is None or not opts.normals) else nrm, faces=f_out)
     meta = {
         "seed": seed,
-        "phenotype": dict(zip(body.anny_model().phenotype_labels, ph[0].round(4).tolist())),
+        "phenotype": dict(zip(body.phenotype_labels(), ph[0].round(4).tolist())),
         "yaw_deg": float(yaw),
         "offset": offset.tolist(),
         "units": opts.units,

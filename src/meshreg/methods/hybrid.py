@@ -150,9 +150,9 @@ RESET_TOP = {"lower leg.L at rest": "lowerleg01.L", "lower leg.R at rest": "lowe
 
 def descendants(bone: str) -> np.ndarray:
     """Indices of ``bone`` and every bone below it in Anny's kinematic tree."""
-    from meshreg import body
+    from meshreg.anny_data import anny_data
 
-    labels, parents = body.bone_labels(), list(body.anny_model().bone_parents)
+    labels, parents = anny_data().bone_labels, list(anny_data().bone_parents)
     out = {labels.index(bone)}
     for j, p in enumerate(parents):  # parents come before their children
         if p in out:
@@ -162,11 +162,12 @@ def descendants(bone: str) -> np.ndarray:
 
 def facing_turned(params):
     """The body turned 180 degrees about its own vertical axis through its root, the pose at rest."""
-    import roma
     import torch
 
-    rot = roma.rotvec_to_rotmat(torch.as_tensor(params.rotation)).numpy() @ np.diag([-1.0, -1.0, 1.0])
-    out = dataclasses.replace(params, pose=np.zeros_like(params.pose), rotation=roma.rotmat_to_rotvec(torch.as_tensor(rot)).numpy())
+    from meshreg.rotations import rotmat_to_rotvec, rotvec_to_rotmat
+
+    rot = rotvec_to_rotmat(torch.as_tensor(params.rotation)).numpy() @ np.diag([-1.0, -1.0, 1.0])
+    out = dataclasses.replace(params, pose=np.zeros_like(params.pose), rotation=rotmat_to_rotvec(torch.as_tensor(rot)).numpy())
     out.translation = params.translation + params.joints(canonical=True)[0] - out.joints(canonical=True)[0]
     return out
 
