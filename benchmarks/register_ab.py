@@ -2,11 +2,12 @@
 earlier commit's, the two alternating on the same scan (this 2-core machine is shared and noisy:
 only runs side by side compare; read the medians and the ratio).
 
-    .venv/bin/python benchmarks/register_ab.py REV [--scan SCAN] [--runs 3] [--json OUT]
+    .venv/bin/python benchmarks/register_ab.py REV [--scan SCAN] [--method M] [--runs 3] [--json OUT]
 
 REV: the commit to compare against (its ``src/`` is unpacked with ``git archive`` into a temporary
 folder and put first on PYTHONPATH). SCAN: default the demo's scan (seed 7, 60k
-points, written to a temporary folder). Each run is a fresh process, as a user's would be, so the
+points, written to a temporary folder). M: ``register``'s ``--method`` (default its own; ``nicp`` does the
+same work on both sides where the hybrid's path can differ by rounding). Each run is a fresh process, as a user's would be, so the
 start-up (torch, Anny, the LVD model) is counted too; the V2V against the synthetic truth shows that
 both registered the same scan.
 """
@@ -27,12 +28,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run_once(src: Path, scan: Path, out: Path) -> dict:
+def run_once(src: Path, scan: Path, out: Path, method: str | None = None) -> dict:
     """One `meshreg register` process on ``scan`` with the package under ``src`` first on the path."""
     env = {**os.environ, "PYTHONPATH": str(src)}
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "meshreg.cli", "register", str(scan), "-o", str(out), "-q"],
+    extra = ["--method", method] if method else []
+    proc = subprocess.run([sys.executable, "-m", "meshreg.cli", "register", str(scan), "-o", str(out), "-q", *extra],
                           env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -53,6 +55,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("rev", help="the commit to compare against")
     ap.add_argument("--scan", help="a scan file (default: the demo's synthetic scan)")
+    ap.add_argument("--method", help="register's --method (default: its default)")
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--json")
     args = ap.parse_args()
@@ -75,7 +78,7 @@ def main():
     for i in range(args.runs):
         for name, src in sides.items():
             out = tmp / f"{name}_{i}.ply"
-            r = run_once(src, scan, out)
+            r = run_once(src, scan, out, args.method)
             if gt is not None and gt.exists():
                 r["v2v_mm"] = round(v2v_mm(out, gt), 2)
             runs[name].append(r)
@@ -86,7 +89,8 @@ def main():
           f"CPU {med['before']['cpu_s']:.1f} -> {med['after']['cpu_s']:.1f} s")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"command": f"benchmarks/register_ab.py {args.rev} --runs {args.runs}", "scan": str(args.scan or "demo (seed 7)"),
+            method = f" --method {args.method}" if args.method else ""
+            json.dump({"command": f"benchmarks/register_ab.py {args.rev}{method} --runs {args.runs}", "scan": str(args.scan or "demo (seed 7)"),
                        "runs": runs, "median": med, "wall_ratio": round(ratio, 3)}, f, indent=1)
 
 

@@ -708,3 +708,25 @@ def test_repair_moves():
     head = hybrid.limb_move(p, hybrid.HEAD_RESET, None, None)
     zero = {labels[i] for i in np.flatnonzero(np.all(head.pose == 0, axis=1))}
     assert zero == {"neck01", "neck02", "neck03", "head", "eye.L", "eye.R"}, zero
+
+
+def test_swap_check_refines_a_nearly_as_good_swap_on_a_poor_body(monkeypatch):
+    """Above ``HEAD_REPAIR_SCORE`` the swap check refines a swap quick-ranked within ``REPAIR_SLACK`` of the
+    body and keeps it by ``REPAIR_MIN_GAIN`` (held-out 5020: swapped legs quick-scored 14.82 against the body's
+    14.64 mm, refined fully 10.1 mm, then 1.4 mm V2V with a reset; without it 47.6 mm); a body under it keeps the
+    strict ranking (a rest pose's mirrored legs rank near the body: no full refinement there)."""
+    from meshreg.anny_params import AnnyParams
+    from meshreg.methods import hybrid
+
+    calls = []
+
+    def recorded(params, score, target, opts, deadline, stages=None, passes=3, judge=None, slack=1.0, min_gain=0.0):
+        calls.append((stages, slack, min_gain))
+        return params, score, []
+
+    monkeypatch.setattr(hybrid, "repair_limbs", recorded)
+    for head, slack, gain in ((True, hybrid.REPAIR_SLACK, hybrid.REPAIR_MIN_GAIN), (False, 1.0, 0.0)):
+        calls.clear()
+        hybrid.check_swaps(AnnyParams.neutral(), 0.012, None, None, None, None, head=head)
+        assert calls[0] == ((hybrid.SWAPS,), slack, gain), calls
+        assert ((hybrid.HEAD_STAGE,), 1.0, 0.0) in calls if head else all(c[0] != (hybrid.HEAD_STAGE,) for c in calls)

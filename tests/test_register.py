@@ -101,12 +101,22 @@ def synth_case(tmp_path_factory, anny):
     return out
 
 
+# the CLI as `python -m meshreg.cli`, then which of the modules a registration should not need it imported
+_WATCHED = ("import runpy, sys\ntry:\n    runpy.run_module('meshreg.cli', run_name='__main__')\nexcept SystemExit as e:\n    code = e.code\n"
+            "print('imported:', [m for m in ('anny', 'roma', 'torch._dynamo') if m in sys.modules], file=sys.stderr)\nsys.exit(code)")
+
+
 def test_cli_register_end_to_end(synth_case, tmp_path):
+    """... without importing anny, roma or torch's compiler stack (~1.3 s of start-up: Anny's constants
+    come from meshreg.anny_data's cache, the rotations and L-BFGS are our own)."""
     scan = synth_case / "scan.ply"
     before = scan.read_bytes()
     out = tmp_path / "fit.ply"
-    r = _run("register", str(scan), "-o", str(out), "--report", str(tmp_path / "r.json"), "--png", str(tmp_path / "r.png"), "-q")
+    args = ["register", str(scan), "-o", str(out), "--report", str(tmp_path / "r.json"), "--png", str(tmp_path / "r.png"), "-q"]
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    r = subprocess.run([sys.executable, "-c", _WATCHED, *args], capture_output=True, text=True, env=env)
     assert r.returncode == 0, r.stderr
+    assert "imported: []" in r.stderr, r.stderr
     assert scan.read_bytes() == before
     fit = trimesh.load(out, process=False)
     assert len(fit.vertices) == 13718

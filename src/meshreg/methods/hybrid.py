@@ -273,9 +273,10 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
 
 
 def check_swaps(params, score: float, target, opts, deadline, judge, head: bool):
-    """The repair of a full scan's body under ``REPAIR_SCORE``: the swaps (``SWAPS``) and, with ``head``,
-    the head stage, one pass; where a swap is kept, the resets next (``RESETS``: uncrossed, a knee is
-    often bent the wrong way; measured on held-out wide 5020, its body at 14.99 mm just under the
+    """The repair of a full scan's body under ``REPAIR_SCORE``: the swaps (``SWAPS``; with ``head``, i.e. above
+    ``HEAD_REPAIR_SCORE``, the best refined fully when quick-ranked within ``REPAIR_SLACK`` of the body and kept
+    by ``REPAIR_MIN_GAIN``, as in the repair: BENCHMARKS "Session 28") and, with ``head``, the head stage, one
+    pass; where a swap is kept, the resets next (``RESETS``: uncrossed, a knee is often bent the wrong way; measured on held-out wide 5020, its body at 14.99 mm just under the
     threshold: 20.9 -> 1.6 mm V2V, BENCHMARKS "Session 18"), and the resets on the body before the swap
     as well, the better-scoring of the two kept ("Session 25"); with ``head`` and no swap kept, the resets
     of the limbs turned at least ``RESET_MIN_DEG`` (:func:`folded_resets`; kept by ``REPAIR_MIN_GAIN``;
@@ -285,7 +286,14 @@ def check_swaps(params, score: float, target, opts, deadline, judge, head: bool)
     measured on a cut scan, 198.8 -> 52.1 mm V2V, BENCHMARKS "Session 24"). Returns (params, score,
     moves kept)."""
     before = (params, score)
-    params, score, kept = repair_limbs(params, score, target, opts, deadline, (SWAPS, HEAD_STAGE) if head else (SWAPS,), 1, judge)
+    # a body explaining the scan poorly (above HEAD_REPAIR_SCORE): a swap quick-ranked within REPAIR_SLACK is refined fully
+    # and kept by REPAIR_MIN_GAIN, as in the repair (held-out 5020: swapped legs quick-scored 14.82 against the body's 14.64,
+    # refined 10.1 -> 1.4 mm V2V with a reset; not refined, 47.6)
+    params, score, kept = repair_limbs(params, score, target, opts, deadline, (SWAPS,), 1, judge,
+                                       slack=REPAIR_SLACK if head else 1.0, min_gain=REPAIR_MIN_GAIN if head else 0.0)
+    if head:
+        params, score, more = repair_limbs(params, score, target, opts, deadline, (HEAD_STAGE,), 1, judge)
+        kept = kept + more
     if any(m in SWAPS for m in kept):
         params, score, more = repair_limbs(params, score, target, opts, deadline, (RESETS,), 1, judge)
         # the resets on the body before the swap too: a knee bent the wrong way can let the swapped legs
