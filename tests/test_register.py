@@ -117,6 +117,9 @@ def test_cli_register_end_to_end(synth_case, tmp_path):
     r = subprocess.run([sys.executable, "-c", _WATCHED, *args], capture_output=True, text=True, env=env)
     assert r.returncode == 0, r.stderr
     assert "imported: []" in r.stderr, r.stderr
+    r = subprocess.run([sys.executable, "-c", _WATCHED, "register", str(scan), "-o", str(tmp_path / "nicp.ply"), "--method", "nicp", "-q"],
+                       capture_output=True, text=True, env=env)  # NICP alone and its shape prior too
+    assert r.returncode == 0 and "imported: []" in r.stderr, r.stderr
     assert scan.read_bytes() == before
     fit = trimesh.load(out, process=False)
     assert len(fit.vertices) == 13718

@@ -5,7 +5,7 @@ axis, so a body whose proportions differ from the template's ends up with vertic
 along it. Starting NICP from the Anny body whose phenotype (gender, age, muscle, weight,
 height, proportions) best fits the scan removes most of that. The fit alternates a
 similarity (Umeyama on trimmed two-way matches) with a Gauss-Newton step on the
-phenotype, using a finite-difference Jacobian (one batched Anny call per iteration).
+phenotype, using a finite-difference Jacobian (one batched body evaluation per iteration).
 """
 from __future__ import annotations
 
@@ -48,7 +48,7 @@ def fit_phenotype(target_points: np.ndarray, target_normals: np.ndarray, sim: Si
         step = batch[1:] - ph  # actual finite-difference steps (clipped at the bounds)
         step = np.where(np.abs(step.diagonal()) < 1e-9, -h, step.diagonal())
         batch[1:] = ph + np.diag(step)
-        verts = body.pose_bodies(batch, None if pose is None else pose.repeat(7, 1, 1, 1))[:, sub]  # (7, S, 3)
+        verts = _bodies(batch, pose)[:, sub]  # (7, S, 3)
         base = verts[0]
         jac = (verts[1:] - base[None]) / step[:, None, None]  # (6, S, 3)
         (f_src, f_tgt, d1), (r_tgt, r_src) = two_way_matches(sim.apply(base), tgt, tree)
@@ -76,19 +76,30 @@ def fit_phenotype(target_points: np.ndarray, target_normals: np.ndarray, sim: Si
         history.append({"iter": it, "trimmed_mean_distance": score, "phenotype": ph.round(4).tolist()})
         ph = np.clip(ph + np.clip(delta, -max_step, max_step), 0.0, 1.0)
     _, ph, sim = best
-    verts = body.pose_bodies(ph[None], pose)[0]
+    verts = _bodies(ph[None], pose)[0]
     labels = body.phenotype_labels()
     return verts, sim, {"phenotype": dict(zip(labels, ph.round(4).tolist())), "history": history}
 
 
+def _bodies(phenotypes: np.ndarray, pose) -> np.ndarray:
+    """(B, V, 3) the bodies of phenotypes (B, 6): at rest (``pose`` None, as ``register`` asks) by our own
+    forward pass (:func:`meshreg.anny_params.rest_bodies`, Anny's to 2e-15, without importing Anny), else
+    in Anny pose matrices (1, J, 4, 4) by Anny's."""
+    from meshreg import body
+    from meshreg.anny_params import rest_bodies
+
+    if pose is None:
+        return rest_bodies(phenotypes)
+    return body.pose_bodies(phenotypes, pose.repeat(len(phenotypes), 1, 1, 1))
+
+
 def _grid_start(tgt, tree, sim, sub, pose):
     """Best (age, height) start on a grid, the other phenotypes at 0.5; rigid placement."""
-    from meshreg import body
     from meshreg.align import icp_similarity
 
     ages, heights = (0.2, 0.45, 0.7, 1.0), (0.0, 0.33, 0.67, 1.0)
     grid = np.array([[0.5, a, 0.5, 0.5, hgt, 0.5] for a in ages for hgt in heights])
-    verts = body.pose_bodies(grid, None if pose is None else pose.repeat(len(grid), 1, 1, 1))[:, sub]
+    verts = _bodies(grid, pose)[:, sub]
     best = None
     for ph, v in zip(grid, verts):
         rot = sim.rotation
