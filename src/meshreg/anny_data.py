@@ -77,14 +77,15 @@ class AnnyData:
 
 def cell_corners(anchors: tuple, seg: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A cell of the anchor grid (per phenotype, the index of the anchor ending its segment): its corner
-    ``lo`` (6,), ``width`` (6,) and its 64 corners (64, 6), the first phenotype slowest."""
+    ``lo`` (6,), ``width`` (6,) and which end each of its 64 corners takes (64, 6) bool, the first
+    phenotype slowest (the corners: ``lo + bits * width``)."""
     lo = np.array([a[s - 1] for a, s in zip(anchors, seg)])
     width = np.array([a[s] - a[s - 1] for a, s in zip(anchors, seg)])
     bits = np.array(list(itertools.product((0, 1), repeat=len(seg))), dtype=bool)
-    return lo, width, lo + bits * width
+    return lo, width, bits
 
 
-def _anny_version() -> str:
+def anny_version() -> str:
     try:
         import importlib.metadata
 
@@ -95,7 +96,7 @@ def _anny_version() -> str:
 
 def cache_path() -> str:
     root = os.environ.get("MESHREG_CACHE_DIR") or os.path.join(os.path.expanduser("~"), ".cache", "meshreg")
-    return os.path.join(root, f"anny-{_anny_version()}-data{FORMAT}.npz")
+    return os.path.join(root, f"anny-{anny_version()}-data{FORMAT}.npz")
 
 
 def build_arrays() -> dict:
@@ -109,8 +110,8 @@ def build_arrays() -> dict:
     corners = []
     with torch.no_grad():
         for seg in segs:
-            _, _, pts = cell_corners(anchors, seg)
-            _, ph, lc, fa = m.get_tensor_inputs(None, torch.from_numpy(pts).to(m.dtype), None, None)
+            lo, width, bits = cell_corners(anchors, seg)
+            _, ph, lc, fa = m.get_tensor_inputs(None, torch.from_numpy(lo + bits * width).to(m.dtype), None, None)
             corners.append(m._get_phenotype_blendshape_coefficients(ph, lc, fa).numpy())
     _, order, _, parent = (t.numpy() for t in m.kinematic_chain_indices)
     out = {

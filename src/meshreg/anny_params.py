@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import itertools
 import json
 
 import numpy as np
@@ -111,13 +110,13 @@ class AnnyParams:
 
     # ---- JSON -----------------------------------------------------------------------------
     def to_dict(self) -> dict:
-        from meshreg.anny_data import anny_data
+        from meshreg.anny_data import anny_data, anny_version
 
         m = anny_data()
         d = {
             "format": FORMAT,
             "version": 1,
-            "anny_version": _anny_version(),
+            "anny_version": anny_version(),
             "phenotype": dict(zip(m.phenotype_labels, np.round(self.phenotype, 6).tolist())),
             "pose_local_ref_rotvec": {b: np.round(r, 6).tolist() for b, r in zip(m.bone_labels, self.pose)},
             "rotation_rotvec": np.round(self.rotation, 8).tolist(),
@@ -314,9 +313,8 @@ def _cell(seg: tuple) -> dict:
     Anny's coefficients at the cell's 64 corners (:mod:`meshreg.anny_data`) by inclusion-exclusion (exact to rounding)."""
     from meshreg.anny_data import anny_data, cell_corners
 
-    lo, width, _ = cell_corners(_anchors()[0], seg)
+    lo, width, bits = cell_corners(_anchors()[0], seg)  # bits: (64, 6), the first phenotype slowest
     n = len(seg)
-    bits = np.array(list(itertools.product((0, 1), repeat=n)), dtype=bool)  # (64, 6), the first phenotype slowest
     terms = anny_data().corner_coefficients(seg).reshape((2,) * n + (-1,))
     for axis in range(n):  # Moebius transform: the term of S is the alternating sum over its subsets' corners
         lower, upper = np.split(terms, 2, axis)
@@ -493,8 +491,3 @@ def pose_matrices(pose, rotation, translation) -> torch.Tensor:
     bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=f64).expand(b, pose.shape[1], 1, 4)
     return torch.cat([top, bottom], -2)
 
-
-def _anny_version() -> str:
-    from meshreg.anny_data import _anny_version as version
-
-    return version()
