@@ -128,6 +128,7 @@ def test_cli_register_end_to_end(synth_case, tmp_path):
     assert v2v < 25.0, v2v
     rep = json.loads((tmp_path / "r.json").read_text())
     assert {"prepare", "lvd", "anny_fit", "nicp", "total"} <= set(rep["timings_s"])
+    assert rep["settings"]["cpu"]["omp_wait_policy"] in ("active", "passive") and rep["settings"]["cpu"]["torch_threads"] >= 1
     assert (tmp_path / "r.png").stat().st_size > 10_000
 
 

@@ -157,9 +157,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from meshreg import cpu
     from meshreg.errors import MeshregError
 
     args = build_parser().parse_args(argv)
+    args.omp_wait_policy = cpu.share_if_busy()  # before torch starts: two busy processes' spinning threads stall each other
     try:
         return {"register": cmd_register, "synth": cmd_synth, "bench": cmd_bench, "demo": cmd_demo,
                 "train": cmd_train, "fit": cmd_fit, "repose": cmd_repose, "batch": cmd_batch, "sdf": cmd_sdf, "garment": cmd_garment,
@@ -197,6 +199,13 @@ def _check_outputs(inputs, outputs):
         seen.add(po)
 
 
+def _cpu_settings(args) -> dict:
+    """For the report: torch's threads and OpenMP's wait policy (:func:`meshreg.cpu.share_if_busy`)."""
+    import torch
+
+    return {"torch_threads": torch.get_num_threads(), "omp_wait_policy": getattr(args, "omp_wait_policy", "active")}
+
+
 def cmd_register(args) -> int:
     from meshreg.api import register
     from meshreg.errors import Deadline, MeshregError
@@ -213,6 +222,7 @@ def cmd_register(args) -> int:
     reg = register(args.scan, template=args.template, method=args.method, landmarks=args.landmarks,
                    units=args.units, up=args.up, progress=not args.quiet, seed=args.seed,
                    max_seconds=args.max_seconds)
+    reg.settings["cpu"] = _cpu_settings(args)
     write_registration(reg, args.out, args.report, args.png, forbid=(args.scan,), html=args.html, scan=args.scan)
     wall = time.perf_counter() - t0
     if not args.quiet:
@@ -615,6 +625,7 @@ def cmd_demo(args) -> int:
     t = time.perf_counter()
     reg = register(paths["scan"], progress=True, seed=0)
     reg_s = time.perf_counter() - t
+    reg.settings["cpu"] = _cpu_settings(args)
     m = metrics.v2v(reg.vertices, case.gt, 1.0, body.vertex_parts(), body.PART_NAMES)
     err = metrics.per_vertex_error_mm(reg.vertices, case.gt)
     with all_or_nothing():
