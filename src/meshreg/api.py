@@ -295,6 +295,7 @@ def _finish(scan, frame, tmpl, target, verts_c, conf, match, method, history, ti
             "target_points": int(len(target.points)),
             "scan_points": int(target.n_raw),
             "removed_points": target.removed,
+            "normals_flipped": bool(target.normals_flipped),
             "landmarks": 0 if lm is None else int(len(lm[0])),
             "fit_quality": fit_quality(verts_c, target.points, tmpl.name, _body_score(align_info)),
         },

@@ -159,6 +159,34 @@ def smoothed_vertex_normals(vertices: np.ndarray, faces: np.ndarray, iterations:
     return _normalise(out)
 
 
+def normals_inward(points: np.ndarray, normals: np.ndarray) -> bool:
+    """Whether a scan's normals (N, 3) point into its surface (a mesh whose faces wind the other way, a
+    scanner's inward normals): fewer than half point away from the points' centroid and fewer than half
+    of the surface curves away from them (:func:`convex_share`). With outward normals the first share
+    was 0.59-0.84 on every full scan of ``benchmarks/case_set.py`` but as low as 0.39 on single views,
+    the second 0.56-0.80 on all (BENCHMARKS "Session 29"): a body is convex at a few centimetres."""
+    c = points.mean(axis=0)
+    away = float(np.mean(np.einsum("nd,nd->n", normals, points - c) > 0))
+    return away < 0.5 and convex_share(points, normals) < 0.5
+
+
+def convex_share(points: np.ndarray, normals: np.ndarray, k: int = 32, at_most: int = 10_000) -> float:
+    """The share of points (N, 3) where the surface curves away from the normal (N, 3): the offsets
+    of the ``k`` nearest points along it fall with their squared distance across it (a least-squares
+    slope). On at most ``at_most`` points (a fixed subsample: ~5 cm neighbourhoods on a body)."""
+    if len(points) > at_most:
+        pick = np.random.default_rng(0).choice(len(points), at_most, replace=False)
+        points, normals = points[pick], normals[pick]
+    k = min(k, len(points))
+    _, nbr = cKDTree(points).query(points, k=k, workers=-1)
+    d = points[nbr[:, 1:]] - points[:, None]  # (n, k - 1, 3)
+    along = np.einsum("nkd,nd->nk", d, normals)
+    across = np.einsum("nkd,nkd->nk", d, d) - along**2
+    across = across - across.mean(axis=1, keepdims=True)
+    slope = np.einsum("nk,nk->n", across, along - along.mean(axis=1, keepdims=True))
+    return float(np.mean(slope < 0))
+
+
 def estimate_normals(points: np.ndarray, k: int = 16) -> np.ndarray:
     """(N, 3) unit normals from local PCA, consistently oriented (Hoppe et al. 1992).
 

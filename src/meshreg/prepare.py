@@ -49,7 +49,8 @@ class Target:
     removed: how many raw points the cleaning dropped, by reason; kept_raw: (K,) indices of the
     raw scan points that survived cleaning (point clouds; None for meshes, which are resampled);
     outward: (N, 3) at each border point the unit tangent pointing out of the surface
-    (:func:`meshreg.geometry.border_outward`), zero elsewhere.
+    (:func:`meshreg.geometry.border_outward`), zero elsewhere; normals_flipped: the scan's normals
+    (a mesh's from its faces' winding, or a point cloud's own) pointed inward and were turned round.
     """
 
     points: np.ndarray
@@ -60,6 +61,7 @@ class Target:
     n_raw: int
     kept_raw: np.ndarray | None = None
     outward: np.ndarray | None = None
+    normals_flipped: bool = False
 
 
 def target_from_points(points: np.ndarray, normals: np.ndarray) -> Target:
@@ -200,10 +202,13 @@ def prepare_target(
         normals = geometry.oriented_pca_normals(pts, normals)
     if normals is None or not np.isfinite(normals).all() or (np.linalg.norm(normals, axis=1) < 0.5).mean() > 0.01:
         normals = geometry.estimate_normals(pts)
+    flipped = geometry.normals_inward(pts, normals)  # a mesh wound the other way, a scanner's inward normals
+    if flipped:
+        normals = -normals
     if border is None:
         border = geometry.border_points(pts, normals)
     return Target(points=pts, normals=normals, border=border, frame=frame, removed=removed, n_raw=n_raw, kept_raw=kept_raw,
-                  outward=_outward(pts, normals, border))
+                  outward=_outward(pts, normals, border), normals_flipped=flipped)
 
 
 def _voxel_for(pts: np.ndarray, count: int) -> float:

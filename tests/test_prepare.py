@@ -1,0 +1,57 @@
+"""Scan preparation: the side the normals point to (meshreg.geometry.normals_inward, prepare_target)."""
+import numpy as np
+import pytest
+
+from meshreg import geometry, prepare
+from meshreg.scan import Scan
+from meshreg.synth import SynthOptions, body_case
+
+
+def _ellipsoid(rng, n=3000, noise=0.002, upper_only=False):
+    """Points (n, 3) on an ellipsoid of 0.3 x 0.2 x 0.8 m semi-axes with their outward normals."""
+    d = rng.normal(size=(n, 3))
+    if upper_only:
+        d[:, 0] = np.abs(d[:, 0])  # the half a camera on +x sees
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    axes = np.array([0.3, 0.2, 0.8])
+    p = d * axes
+    normals = geometry._normalise(p / axes**2)
+    return p + rng.normal(scale=noise, size=p.shape), normals
+
+
+def test_convex_share_matches_a_slow_reference(rng):
+    from scipy.spatial import cKDTree
+
+    p, n = _ellipsoid(rng, 600, noise=0.01)
+    n[::3] *= -1  # a third of them flipped
+    _, nbr = cKDTree(p).query(p, k=12)
+    slow = []
+    for i in range(len(p)):
+        d = p[nbr[i, 1:]] - p[i]
+        along = d @ n[i]
+        across = (d**2).sum(1) - along**2
+        slow.append(np.polyfit(across, along, 1)[0] < 0)
+    assert geometry.convex_share(p, n, k=12) == pytest.approx(np.mean(slow))
+
+
+@pytest.mark.parametrize("upper_only", [False, True])
+def test_inward_normals_are_told_from_outward_ones(rng, upper_only):
+    p, n = _ellipsoid(rng, upper_only=upper_only)
+    assert not geometry.normals_inward(p, n)
+    assert geometry.normals_inward(p, -n)
+    assert geometry.convex_share(p, n) > 0.9
+
+
+def test_a_mesh_wound_the_other_way_gets_the_same_target(anny):
+    """A body mesh with its faces' winding reversed (as an export to a mirrored frame leaves it): its
+    normals come out inward and are turned: they agree with those of the mesh as it was (the surface is
+    sampled elsewhere: a face's corners come in another order)."""
+    from scipy.spatial import cKDTree
+
+    scan = body_case(3, SynthOptions(kind="mesh", wideness=0.35)).scan
+    frame = prepare.make_frame(scan)
+    as_is = prepare.prepare_target(scan, frame, rng=np.random.default_rng(0))
+    reversed_ = prepare.prepare_target(Scan(points=scan.points, faces=scan.faces[:, ::-1].copy()), frame, rng=np.random.default_rng(0))
+    assert not as_is.normals_flipped and reversed_.normals_flipped
+    _, near = cKDTree(as_is.points).query(reversed_.points)
+    assert np.mean(np.einsum("nd,nd->n", reversed_.normals, as_is.normals[near]) > 0) > 0.98
