@@ -1,7 +1,7 @@
 """The hybrid on a fixed set of synthetic cases, V2V and seconds per case: the set used to judge a change
 to the hybrid (it is chaotic: a change is judged on many cases, not one).
 
-    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|depth|booth|sparse|scenes|fresh|meshes|poses] [--seeds A,B] [--json OUT]
+    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|depth|booth|sparse|scenes|fresh|meshes|poses|reversed] [--seeds A,B] [--json OUT]
 
 Cases are :mod:`lvd_eval`'s (3 mm noise, any facing, 40k points): ``full``: the 9 held-out full scans
 (rest, everyday, wide; seeds 5000+) and the wide scans of the dev seeds 6000-6400 (15); ``single``: the
@@ -17,7 +17,10 @@ noise), remeshed as ``scenes``' (``mesh_detail`` 1, ~33k triangles) and as a den
 (``mesh_detail`` 3, ~530k triangles 1.4 mm across, under 3 mm noise: its faces' normals nearly random), first run in session 25;
 ``depth``: ``single``'s bodies, poses and views seen by a pinhole camera (a depth sensor) 2 m from the body's centre
 (``SynthOptions.camera_m``), first run in session 26; ``poses``: 15 full scans (40k points, 3 mm noise, any facing) of
-structured poses (``poses.STANCES``: T-pose, sitting, squat, arms up, walking; seeds 9500-9502), first run in session 27.
+structured poses (``poses.STANCES``: T-pose, sitting, squat, arms up, walking; seeds 9500-9502), first run in session 27;
+``reversed``: scans whose normals point inward, ``meshes``' 6 remeshed scans (``mesh_detail`` 1) with their faces wound the
+other way and ``scenes``' 3 everyday point clouds plus 3 wide ones (seeds 7110-7112) with their normals negated, first run in session 29;
+``mixed``: ``reversed``' 6 mesh scans with each face wound at random, first run in session 29 (``--as-is``: the control of both).
 """
 from __future__ import annotations
 
@@ -77,9 +80,31 @@ def case_list(which: str) -> list:
     elif which == "poses":  # first run in session 27: structured poses (poses.STANCES), not the sampler's
         base = SynthOptions(kind="points", n_points=40_000, noise_mm=3.0, yaw_deg=None)
         out += [(f"stance_{st}", dataclasses.replace(base, stance=st), s) for st in STANCES for s in (9500, 9501, 9502)]
+    elif which == "mixed":  # first run in session 29: each face wound at random (mixed_*: see inward())
+        mesh = SynthOptions(kind="mesh", noise_mm=3.0, yaw_deg=None)
+        out += [(f"mixed_mesh_w{w:g}", dataclasses.replace(mesh, wideness=w), s) for w in (0.35, 0.8) for s in (7300, 7301, 7302)]
+    elif which == "reversed":  # first run in session 29: inward normals (reversed_*: see inward())
+        base = SynthOptions(kind="points", n_points=40_000, noise_mm=3.0, yaw_deg=None)
+        mesh = SynthOptions(kind="mesh", noise_mm=3.0, yaw_deg=None)
+        out += [(f"reversed_mesh_w{w:g}", dataclasses.replace(mesh, wideness=w), s) for w in (0.35, 0.8) for s in (7300, 7301, 7302)]
+        out += [(f"reversed_points_w{w:g}", dataclasses.replace(base, wideness=w), s) for w, s0 in ((0.35, 7100), (0.8, 7110))
+                for s in range(s0, s0 + 3)]
     else:
         raise SystemExit(f"unknown set {which}")
     return out
+
+
+def inward(scan, mixed: bool = False):
+    """The scan with its normals pointing inward: a mesh's faces wound the other way, a point cloud's
+    normals negated; ``mixed``: a mesh's faces each wound at random (seeded)."""
+    if mixed:
+        turn = np.random.default_rng(0).random(len(scan.faces)) < 0.5
+        faces = scan.faces.copy()
+        faces[turn] = faces[turn, ::-1]
+        return dataclasses.replace(scan, faces=faces)
+    if scan.faces is not None:
+        return dataclasses.replace(scan, faces=np.ascontiguousarray(scan.faces[:, ::-1]))
+    return dataclasses.replace(scan, normals=-scan.normals)
 
 
 def warm_up():
@@ -89,13 +114,15 @@ def warm_up():
     register(body_case(1, SynthOptions(kind="points", n_points=20_000)).scan, method="nicp")
 
 
-def run_case(name: str, opts, seed: int) -> dict:
-    """The hybrid on one case: its row (V2V, seconds, the hybrid's choices, timings, fit quality)."""
+def run_case(name: str, opts, seed: int, as_is: bool = False) -> dict:
+    """The hybrid on one case: its row (V2V, seconds, the hybrid's choices, timings, fit quality);
+    ``as_is``: a ``reversed_`` case's scan as it was made (the control)."""
     from meshreg.api import register
 
     case = body_case(seed, opts, name)
+    scan = inward(case.scan, name.startswith("mixed_")) if name.startswith(("reversed_", "mixed_")) and not as_is else case.scan
     t = time.perf_counter()
-    reg = register(case.scan, method="hybrid")
+    reg = register(scan, method="hybrid")
     sec = time.perf_counter() - t
     a = reg.info["prealign"]
     unit = UNIT_SCALE[case.meta["units"]]  # metres per unit of the scan (and of the truth)
@@ -103,7 +130,7 @@ def run_case(name: str, opts, seed: int) -> dict:
             "seconds": round(sec, 1), "limb_repairs": a.get("limb_repairs"), "choice": a.get("hybrid_choice"),
             "timings": {k: round(v, 2) for k, v in reg.timings.items()}, "fit_quality": reg.info.get("fit_quality"),
             "hybrid_scores": a.get("hybrid_scores"), "scores_are": a.get("scores_are"), "one_sidedness": a.get("scan_one_sidedness"),
-            "lvd_view": a.get("lvd_view"), "second_opinion": a.get("second_opinion"), "anny_fit_scores": a.get("anny_fit_scores"), "anny_body_score": a.get("anny_body_score")}
+            "normals_flipped": reg.info.get("normals_flipped"), "lvd_view": a.get("lvd_view"), "second_opinion": a.get("second_opinion"), "anny_fit_scores": a.get("anny_fit_scores"), "anny_body_score": a.get("anny_body_score")}
 
 
 def summarise(rows: list) -> dict:
@@ -119,6 +146,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--set", default="full")
     ap.add_argument("--seeds", help="comma-separated: only these cases of the set")
+    ap.add_argument("--as-is", action="store_true", help="set reversed: the scans as made (the control)")
     ap.add_argument("--json")
     args = ap.parse_args()
     warm_up()
@@ -127,14 +155,14 @@ def main():
     for name, opts, seed in case_list(args.set):
         if only is not None and seed not in only:
             continue
-        row = run_case(name, opts, seed)
+        row = run_case(name, opts, seed, args.as_is)
         rows.append(row)
         print(seed, name, row["v2v_mean_mm"], row["seconds"], row["limb_repairs"], flush=True)
     summary = summarise(rows)
     print(summary)
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"set": args.set, "summary": summary, "rows": rows}, f, indent=1)
+            json.dump({"set": args.set + (" (as is)" if args.as_is else ""), "summary": summary, "rows": rows}, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -55,3 +55,34 @@ def test_a_mesh_wound_the_other_way_gets_the_same_target(anny):
     assert not as_is.normals_flipped and reversed_.normals_flipped
     _, near = cKDTree(as_is.points).query(reversed_.points)
     assert np.mean(np.einsum("nd,nd->n", reversed_.normals, as_is.normals[near]) > 0) > 0.98
+
+
+def test_winding_disagreement_counts_edges_run_the_same_way(rng):
+    import trimesh
+
+    faces = trimesh.creation.icosphere(3).faces
+    assert geometry.winding_disagreement(faces) == 0.0
+    assert geometry.winding_disagreement(faces[:, ::-1]) == 0.0  # reversed, but consistently
+    one = faces.copy()
+    one[0] = one[0, ::-1]
+    assert geometry.winding_disagreement(one) == pytest.approx(3 / len(geometry.unique_edges(faces)))
+    mixed = faces.copy()
+    turn = rng.random(len(faces)) < 0.5
+    mixed[turn] = mixed[turn, ::-1]
+    assert 0.4 < geometry.winding_disagreement(mixed) < 0.6
+
+
+def test_a_mesh_with_random_winding_gets_outward_normals(rng):
+    """Each face wound at random: its faces' sides say nothing, and the samples' normals are
+    estimated as a point cloud's (outward on a closed surface)."""
+    import trimesh
+
+    m = trimesh.creation.icosphere(5)
+    v = np.asarray(m.vertices) * [0.3, 0.2, 0.8]
+    faces = m.faces.copy()
+    turn = rng.random(len(faces)) < 0.5
+    faces[turn] = faces[turn, ::-1]
+    scan = Scan(points=v, faces=faces)
+    t = prepare.prepare_target(scan, prepare.frame_for("m", "z"), max_points=8000, remove_floor=False, rng=np.random.default_rng(0))
+    outward = geometry._normalise(t.points / np.array([0.3, 0.2, 0.8]) ** 2)
+    assert np.mean(np.einsum("nd,nd->n", t.normals, outward) > 0.9) > 0.97

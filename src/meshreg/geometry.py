@@ -39,6 +39,21 @@ def boundary_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     return mask
 
 
+def winding_disagreement(faces: np.ndarray) -> float:
+    """The share of a mesh's edges shared by two faces (F, 3) that both run along them the same way:
+    0 where the faces wind consistently (each such edge is i -> j in one face and j -> i in the other),
+    about a half where each face's winding is random."""
+    faces = np.asarray(faces, np.int64)
+    if not faces.size:
+        return 0.0
+    n = int(faces.max()) + 1
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    undirected, counts = _sorted_unique(e.min(1) * n + e.max(1))
+    shared = int((counts == 2).sum())
+    _, same = _sorted_unique(e[:, 0] * n + e[:, 1])
+    return float((same >= 2).sum()) / max(shared, 1)
+
+
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(F, 3) unit face normals (zero for degenerate faces)."""
     v = vertices[faces]

@@ -17,6 +17,7 @@ from meshreg.scan import Scan
 UNIT_SCALE = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 UP_AXES = ("z", "y", "x", "-z", "-y", "-x")
 UP_CHOICES = ("auto",) + UP_AXES
+MESH_WINDING_DISAGREEMENT = 0.05  # above this share of shared edges run the same way by both faces, a mesh's normals are estimated as a point cloud's
 MESH_NORMALS = "pca"  # a mesh scan's normals: "pca" (of its samples, on the side of MESH_SIDE_RINGS-smoothed vertex normals) or "faces"
 MESH_SIDE_RINGS = 24  # geometry.smoothed_vertex_normals' iterations: ~5 edges deep (measured on a dense noisy mesh: 16-64 alike)
 UP_RATIO = 0.95  # a horizontal axis at least this long relative to z makes the scan's up axis doubtful (see up_candidates)
@@ -198,7 +199,7 @@ def prepare_target(
         pts = pts[idx]
         normals = None if normals is None else normals[idx]
         border = None if border is None else border[idx]
-    if scan.is_mesh and MESH_NORMALS == "pca":  # the surface's normals at the scale of the points kept
+    if scan.is_mesh and MESH_NORMALS == "pca" and normals is not None:  # the surface's normals at the scale of the points kept
         normals = geometry.oriented_pca_normals(pts, normals)
     if normals is None or not np.isfinite(normals).all() or (np.linalg.norm(normals, axis=1) < 0.5).mean() > 0.01:
         normals = geometry.estimate_normals(pts)
@@ -220,19 +221,22 @@ def _voxel_for(pts: np.ndarray, count: int) -> float:
 
 
 def _mesh_samples(pts, faces, count, rng):
-    """Mesh scan -> surface samples with face normals and border flags."""
+    """Mesh scan -> surface samples (count, 3), their normals from the faces (count, 3) or None where
+    the faces wind inconsistently, and border flags (count,)."""
     faces = faces[np.ptp(pts[faces], axis=1).max(axis=1) > 0]  # drop faces collapsed to a point
     if len(faces) == 0:
         raise MeshregError("the mesh has only degenerate faces")
     n = max(count, 1)
     samples, fid, bary = geometry.sample_surface(pts, faces, n, rng)
+    on_border = geometry.boundary_vertices(faces, len(pts))
+    border = on_border[faces[fid]].any(axis=1)
+    if geometry.winding_disagreement(faces) > MESH_WINDING_DISAGREEMENT:  # the faces' sides say nothing: as a point cloud's
+        return samples, None, border
     if MESH_NORMALS == "pca":  # the side, for prepare_target's PCA normals
         side = geometry.smoothed_vertex_normals(pts, faces, MESH_SIDE_RINGS)
         normals = geometry._normalise(np.einsum("nk,nkd->nd", bary, side[faces[fid]]))
     else:
         normals = geometry.face_normals(pts, faces)[fid]
-    on_border = geometry.boundary_vertices(faces, len(pts))
-    border = on_border[faces[fid]].any(axis=1)
     return samples, normals, border
 
 
