@@ -43,16 +43,20 @@ def test_agrees_with_trimesh_on_easy_pair():
     assert np.linalg.norm(ours.vertices - gt, axis=1).mean() <= np.linalg.norm(peer - gt, axis=1).mean() + 1e-3
 
 
-def test_output_in_scan_units_and_frame():
-    """The same scan in mm and y-up gives the same fit, in mm and y-up (a Template object is canonical)."""
-    from meshreg.prepare import up_rotation
+@pytest.mark.parametrize("units", ["mm", "in"])
+def test_output_in_scan_units_and_frame(units):
+    """The same scan in mm (or inches) and y-up gives the same fit, in those units and y-up (a Template
+    object is canonical)."""
+    from meshreg.prepare import UNIT_SCALE, up_rotation
 
     v, f, gt, dense = _pair(2)
     base = register(Scan(points=np.asarray(dense.vertices), faces=np.asarray(dense.faces)), template=Template(v, f, "e"), units="m")
     r = up_rotation("y").T  # canonical z-up -> a y-up file
-    scan_mm = np.asarray(dense.vertices) @ r.T * 1000
-    other = register(Scan(points=scan_mm, faces=np.asarray(dense.faces)), template=Template(v, f, "e"), units="mm", up="y")
-    np.testing.assert_allclose(other.vertices / 1000 @ r, base.vertices, atol=2e-3)
+    per_m = 1.0 / UNIT_SCALE[units]
+    scan = np.asarray(dense.vertices) @ r.T * per_m
+    other = register(Scan(points=scan, faces=np.asarray(dense.faces)), template=Template(v, f, "e"), units=units, up="y")
+    assert other.units == units
+    np.testing.assert_allclose(other.vertices / per_m @ r, base.vertices, atol=2e-3)
 
 
 def test_up_candidates_doubt_only_a_body_lying_along_x_or_y():

@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 
 UP_CHOICES = ("auto", "z", "y", "x", "-z", "-y", "-x")  # meshreg.prepare.UP_CHOICES (not imported: --help stays fast)
+UNITS = ("m", "cm", "mm", "in")  # meshreg.prepare.UNIT_SCALE's keys
+UNITS_HELP = "the scan's length unit (default auto: m, cm or mm from its size; inches only when named)"
 
 
 class _Parser(argparse.ArgumentParser):
@@ -36,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--report", help="JSON report: timings per stage, settings, pre-alignment")
     r.add_argument("--png", help="picture of the fit coloured by confidence")
     r.add_argument("--html", help="offline 3D report: scan, fit coloured by confidence, correspondence lines")
-    r.add_argument("--units", default="auto", choices=["auto", "m", "cm", "mm"])
+    r.add_argument("--units", default="auto", choices=("auto",) + UNITS, help=UNITS_HELP)
     r.add_argument("--up", default="auto", choices=UP_CHOICES, help="the scan's up axis; auto (default): z unless the scan "
                    "is about as long along x or y, then whichever explains it clearly best")
     r.add_argument("--seed", type=int, default=0)
@@ -50,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--template", default="anny", help="'anny' (default) or 'anny-hand'")
     bt.add_argument("--workers", type=int, default=2, help="Ray workers (one CPU each); default 2")
     bt.add_argument("--address", default=None, help="an existing Ray cluster (default: a local Ray runtime)")
-    bt.add_argument("--units", default="auto", choices=["auto", "m", "cm", "mm"])
+    bt.add_argument("--units", default="auto", choices=("auto",) + UNITS, help=UNITS_HELP)
     bt.add_argument("--up", default="auto", choices=UP_CHOICES, help="as for register")
     bt.add_argument("--max-seconds", type=float, default=None, help="per scan: a slower scan is recorded as failed")
     bt.add_argument("--html", action="store_true", help="also an offline 3D report NAME.html per scan")
@@ -63,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--offsets", action="store_true", help="Anny+D: add smooth per-vertex offsets (clothing, hair)")
     f.add_argument("--method", default=None, choices=["nicp", "lvd", "hybrid"], help="registration method for a raw scan")
     f.add_argument("--png", help="picture of the fitted body coloured by its distance to the input")
-    f.add_argument("--units", default="auto", choices=["auto", "m", "cm", "mm"])
+    f.add_argument("--units", default="auto", choices=("auto",) + UNITS, help=UNITS_HELP)
     f.add_argument("--up", default="auto", choices=UP_CHOICES, help="as for register (a registration in Anny's topology: auto is z)")
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--max-seconds", type=float, default=None, help="stop cleanly (exit 2, nothing written) after this wall time")
@@ -124,7 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--noise-mm", type=float, default=2.0)
     s.add_argument("--yaw", default="0", help="degrees, or 'random'")
     s.add_argument("--offset", type=float, default=0.0, help="random offset of at most this many metres")
-    s.add_argument("--units", default="m", choices=["m", "cm", "mm"])
+    s.add_argument("--units", default="m", choices=UNITS)
     s.add_argument("--floor", action="store_true")
     s.add_argument("--stray", type=int, default=0, help="number of stray points")
     s.add_argument("--landmarks", type=int, default=0, help="write this many noisy landmarks")

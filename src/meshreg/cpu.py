@@ -3,10 +3,10 @@
 torch's CPU kernels run on an OpenMP team (one thread per core). Between parallel regions GNU OpenMP's
 threads spin for a while before they sleep, which is fastest when the process has the cores to
 itself. When more threads want to run than there are cores, a spinning thread holds a core that its
-partner needs to reach the barrier: two ``meshreg register`` side by side on this 2-core machine took
-122 s each instead of 20 (BENCHMARKS "Session 29"). With ``OMP_WAIT_POLICY=PASSIVE`` waiting threads
-sleep at once: the same two took 20-23 s each, but a lone run is 15-25% slower, so the passive policy
-is chosen only when the CPU is already busy as the command starts. The number of threads is left as
+partner needs to reach the barrier: two ``meshreg register`` started together on this 2-core machine
+took 95-122 s each, one alone 16-20 s (BENCHMARKS "Session 29"). With ``OMP_WAIT_POLICY=PASSIVE``
+waiting threads sleep at once: the same two took 20-25 s each, but a lone run is 15-25% slower, so
+the passive policy is chosen only when the CPU is already busy as the command starts. The number of threads is left as
 torch chooses it: a result depends on it (its reductions' rounding), never on the load.
 """
 from __future__ import annotations

@@ -14,7 +14,8 @@ from meshreg import geometry
 from meshreg.errors import MeshregError
 from meshreg.scan import Scan
 
-UNIT_SCALE = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+UNIT_SCALE = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}  # metres per unit
+AUTO_UNITS = ("m", "cm", "mm")  # what units="auto" chooses among (not inches: a child scanned in cm is as long in inches as an adult)
 UP_AXES = ("z", "y", "x", "-z", "-y", "-x")
 UP_CHOICES = ("auto",) + UP_AXES
 MESH_WINDING_DISAGREEMENT = 0.05  # above this share of shared edges run the same way by both faces, a mesh's normals are estimated as a point cloud's
@@ -114,23 +115,24 @@ def detect_units(points: np.ndarray, expected_size_m: float = 1.7) -> str:
     """Guess m, cm or mm from the largest extent, compared with the template's size."""
     extent = float(np.ptp(points, axis=0).max())
     best, best_err = None, np.inf
-    for unit, s in UNIT_SCALE.items():
+    for unit in AUTO_UNITS:
+        s = UNIT_SCALE[unit]
         err = abs(np.log(extent * s / expected_size_m))
         if err < best_err:
             best, best_err = unit, err
     if best_err > np.log(20):
         raise MeshregError(
-            f"scan extent {extent:g} fits none of m, cm, mm for a {expected_size_m:.2f} m template; pass --units"
+            f"scan extent {extent:g} fits none of m, cm, mm for a {expected_size_m:.2f} m template; pass --units (m, cm, mm, in)"
         )
     return best
 
 
 def frame_for(units: str, up: str) -> Frame:
-    """A Frame for explicit units (m, cm, mm) and up axis ("auto" reads as z here: the registration
+    """A Frame for explicit units (m, cm, mm, in) and up axis ("auto" reads as z here: the registration
     resolves it, :func:`meshreg.api.register`); rejects anything else."""
     up = "z" if up == "auto" else up
     if units not in UNIT_SCALE:
-        raise MeshregError(f"--units must be one of auto, m, cm, mm; got '{units}'")
+        raise MeshregError(f"--units must be one of auto, {', '.join(UNIT_SCALE)}; got '{units}'")
     return Frame(scale=UNIT_SCALE[units], rotation=up_rotation(up), units=units, up=up)
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from meshreg import geometry
+from meshreg.prepare import UNIT_SCALE
 from meshreg.scan import Scan
 
 KINDS = ("points", "mesh", "partial", "booth")
@@ -43,7 +44,7 @@ class SynthOptions:
     offset_m: float = 0.0  # random translation of at most this size
     floor: bool = False
     stray: int = 0  # stray points
-    units: str = "m"  # m | cm | mm
+    units: str = "m"  # m | cm | mm | in
     normals: bool = True
     n_landmarks: int = 0
     mesh_detail: int = 1  # kind "mesh": midpoint subdivisions after the simplification (each x4 the triangles)
@@ -78,7 +79,7 @@ def body_case(seed: int, opts: SynthOptions, name: str | None = None) -> SynthCa
         sp = rng.uniform(lo, hi, size=(opts.stray, 3))
         pts = np.vstack([pts, sp])
         nrm = None if nrm is None else np.vstack([nrm, geometry._normalise(rng.normal(size=sp.shape))])
-    scale = {"m": 1.0, "cm": 100.0, "mm": 1000.0}[opts.units]
+    scale = 1.0 / UNIT_SCALE[opts.units]
     landmarks = None
     if opts.n_landmarks:
         idx = landmark_vertices(opts.n_landmarks)
