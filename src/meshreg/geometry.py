@@ -48,7 +48,7 @@ def winding_disagreement(faces: np.ndarray) -> float:
         return 0.0
     n = int(faces.max()) + 1
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    undirected, counts = _sorted_unique(e.min(1) * n + e.max(1))
+    _, counts = _sorted_unique(e.min(1) * n + e.max(1))
     shared = int((counts == 2).sum())
     _, same = _sorted_unique(e[:, 0] * n + e[:, 1])
     return float((same >= 2).sum()) / max(shared, 1)
@@ -179,7 +179,7 @@ def normals_inward(points: np.ndarray, normals: np.ndarray) -> bool:
     scanner's inward normals): fewer than half point away from the points' centroid and fewer than half
     of the surface curves away from them (:func:`convex_share`). With outward normals the first share
     was 0.59-0.84 on every full scan of ``benchmarks/case_set.py`` but as low as 0.39 on single views,
-    the second 0.56-0.80 on all (BENCHMARKS "Session 29"): a body is convex at a few centimetres."""
+    the second 0.56-0.87 on all (BENCHMARKS "Session 29"): a body is convex at a few centimetres."""
     c = points.mean(axis=0)
     away = float(np.mean(np.einsum("nd,nd->n", normals, points - c) > 0))
     return away < 0.5 and convex_share(points, normals) < 0.5
