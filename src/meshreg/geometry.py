@@ -176,13 +176,21 @@ def smoothed_vertex_normals(vertices: np.ndarray, faces: np.ndarray, iterations:
 
 def normals_inward(points: np.ndarray, normals: np.ndarray) -> bool:
     """Whether a scan's normals (N, 3) point into its surface (a mesh whose faces wind the other way, a
-    scanner's inward normals): fewer than half point away from the points' centroid and fewer than half
-    of the surface curves away from them (:func:`convex_share`). With outward normals the first share
-    was 0.59-0.84 on every full scan of ``benchmarks/case_set.py`` but as low as 0.39 on single views,
-    the second 0.56-0.87 on all (BENCHMARKS "Session 29"): a body is convex at a few centimetres."""
-    c = points.mean(axis=0)
-    away = float(np.mean(np.einsum("nd,nd->n", normals, points - c) > 0))
-    return away < 0.5 and convex_share(points, normals) < 0.5
+    scanner's inward normals): fewer than half of the surface curves away from them
+    (:func:`convex_share`) and, unless the scan is seen from one side (its mean normal longer than
+    ``ONE_SIDED``), fewer than half point away from the points' centroid. With outward normals, on
+    every scan of ``benchmarks/case_set.py`` (BENCHMARKS "Session 29"): the convex share 0.56-0.87 (a
+    body is convex at a few centimetres); the centroid share 0.59-0.84 on full scans but down to 0.39 on
+    single views; the mean normal's length at most 0.08 on full scans, at least 0.64 on single views."""
+    if convex_share(points, normals) >= 0.5:
+        return False
+    if float(np.linalg.norm(normals.mean(axis=0))) > ONE_SIDED:
+        return True
+    away = float(np.mean(np.einsum("nd,nd->n", normals, points - points.mean(axis=0)) > 0))
+    return away < 0.5
+
+
+ONE_SIDED = 0.3  # normals_inward: a mean unit normal longer than this is a scan seen from one side
 
 
 def convex_share(points: np.ndarray, normals: np.ndarray, k: int = 32, at_most: int = 10_000) -> float:
