@@ -86,3 +86,16 @@ def test_a_mesh_with_random_winding_gets_outward_normals(rng):
     t = prepare.prepare_target(scan, prepare.frame_for("m", "z"), max_points=8000, remove_floor=False, rng=np.random.default_rng(0))
     outward = geometry._normalise(t.points / np.array([0.3, 0.2, 0.8]) ** 2)
     assert np.mean(np.einsum("nd,nd->n", t.normals, outward) > 0.9) > 0.97
+
+
+def test_a_single_view_with_inward_normals_is_turned(anny):
+    """A single view whose outward normals mostly point toward the points' centroid (55% of them here):
+    its curvature alone decides, as made and with its normals negated."""
+    scan = body_case(6031, SynthOptions(kind="partial", wideness=0.35, yaw_deg=None, noise_mm=3.0, n_points=40_000)).scan
+    frame = prepare.make_frame(scan)
+    as_made = prepare.prepare_target(scan, frame, rng=np.random.default_rng(0))
+    c = as_made.points.mean(axis=0)
+    assert np.mean(np.einsum("nd,nd->n", as_made.normals, as_made.points - c) > 0) < 0.5  # the centroid test would mislead
+    inward = prepare.prepare_target(Scan(points=scan.points, normals=-scan.normals), frame, rng=np.random.default_rng(0))
+    assert not as_made.normals_flipped and inward.normals_flipped
+    np.testing.assert_array_equal(inward.normals, as_made.normals)
