@@ -14,6 +14,7 @@ import numpy as np
 
 
 def add_parser(sub, parser_class) -> None:
+    from meshreg.cli import UNITS
     g = sub.add_parser("garment", help="garments: register to a body, transfer skinning, re-pose; synthetic garments; bench")
     gs = g.add_subparsers(dest="garment_command", required=True, parser_class=parser_class)
     s = gs.add_parser("synth", help="a synthetic garment on a random Anny body, with ground truth")
@@ -25,7 +26,7 @@ def add_parser(sub, parser_class) -> None:
     r.add_argument("body", help="body mesh in Anny's topology (e.g. a meshreg register result), same frame and units")
     r.add_argument("-o", "--out", required=True, help="the registration, .npz (read by 'meshreg garment repose')")
     r.add_argument("--method", default="gcn", help="gcn (the default: the shipped graph network), closest or nicp")
-    r.add_argument("--units", default="auto", choices=["auto", "m", "cm", "mm", "in"])
+    r.add_argument("--units", default="auto", choices=("auto",) + UNITS)
     r.add_argument("--registered", help="also write the garment moved onto its body points (a mesh)")
     p = gs.add_parser("repose", help="re-pose a registered garment with its body")
     p.add_argument("registration", help=".npz written by 'meshreg garment register'")

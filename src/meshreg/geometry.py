@@ -5,11 +5,16 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 
-def _edge_keys(faces: np.ndarray) -> tuple[np.ndarray, int]:
-    """(F, 3) triangles -> each face's three edges as int64 keys i * n + j (i < j), (3F,), and n."""
+def _face_edges(faces: np.ndarray) -> tuple[np.ndarray, int]:
+    """(F, 3) triangles -> each face's three edges in its winding order, (3F, 2) int64, and n (vertex bound)."""
     faces = np.asarray(faces, np.int64)
     n = int(faces.max()) + 1 if faces.size else 1
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    return np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), n
+
+
+def _edge_keys(faces: np.ndarray) -> tuple[np.ndarray, int]:
+    """(F, 3) triangles -> each face's three edges as int64 keys i * n + j (i < j), (3F,), and n."""
+    e, n = _face_edges(faces)
     return e.min(1) * n + e.max(1), n
 
 
@@ -43,11 +48,9 @@ def winding_disagreement(faces: np.ndarray) -> float:
     """The share of a mesh's edges shared by two faces (F, 3) that both run along them the same way:
     0 where the faces wind consistently (each such edge is i -> j in one face and j -> i in the other),
     about a half where each face's winding is random."""
-    faces = np.asarray(faces, np.int64)
-    if not faces.size:
+    if not np.size(faces):
         return 0.0
-    n = int(faces.max()) + 1
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e, n = _face_edges(faces)
     _, counts = _sorted_unique(e.min(1) * n + e.max(1))
     shared = int((counts == 2).sum())
     _, same = _sorted_unique(e[:, 0] * n + e[:, 1])
