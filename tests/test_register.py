@@ -226,21 +226,48 @@ def test_fit_quality_flags_a_body_that_misses_the_scan(anny):
 
 def test_fit_quality_flags_a_body_nicp_laid_onto_the_scan(anny):
     """A result on the scan's surface is still suspect when the hybrid's Anny body before NICP explained
-    a full scan poorly (``SUSPECT_BODY_MM``); the body's score counts only where the result is that
-    body on a full scan (not a single view's view_score, not NICP alone's win)."""
-    from meshreg.api import SUSPECT_BODY_MM, _body_score, fit_quality
+    a full scan poorly (``SUSPECT_BODY_RELATIVE`` times a perfect fit's score); the body's score counts only
+    where the result is that body on a full scan (not a single view's view_score, not NICP alone's win)."""
+    from meshreg.api import SUSPECT_BODY_RELATIVE, _body_score, fit_quality
     from meshreg.synth import SynthOptions, body_case
 
     case = body_case(3, SynthOptions(kind="points", wideness=0.3, yaw_deg=0.0, noise_mm=3.0, n_points=40_000))
     on_surface = fit_quality(case.gt, case.scan.points, "anny")
-    good_body = fit_quality(case.gt, case.scan.points, "anny", 0.012)
-    bad_body = fit_quality(case.gt, case.scan.points, "anny", (SUSPECT_BODY_MM + 2.0) / 1000)
+    perfect = on_surface["perfect_fit_mm"]
+    good_body = fit_quality(case.gt, case.scan.points, "anny", 1.2 * perfect / 1000)
+    bad_body = fit_quality(case.gt, case.scan.points, "anny", (SUSPECT_BODY_RELATIVE * perfect + 1.0) / 1000)
     assert not on_surface["suspect"] and "body_score_mm" not in on_surface
-    assert not good_body["suspect"] and good_body["body_score_mm"] == 12.0, good_body
+    assert not good_body["suspect"] and good_body["body_score_mm"] == round(1.2 * perfect, 2), good_body
     assert bad_body["suspect"] and bad_body["fit_score_mm"] == on_surface["fit_score_mm"], bad_body
     full = {"scores_are": "fit_score", "hybrid_choice": "anny", "anny_body_score": 0.03}
     assert _body_score(full) == 0.03
     assert _body_score({**full, "scores_are": "view_score"}) is None and _body_score({**full, "hybrid_choice": "nicp"}) is None
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_fit_quality_is_relative_to_body_size_and_scan_noise(anny, dtype):
+    """A perfect fit's score grows with the body's size (its vertex spacing) and the scan's noise, so
+    ``suspect`` compares ``fit_score_mm`` with ``perfect_fit_mm``: the same scan and fit at 0.4 times the size
+    (a small child) keep their ``relative_score``; a large adult's true body under 10 mm of noise (scoring
+    over the old absolute 15 mm) is not suspect, and ``scan_noise_mm`` finds the noise across the surface
+    (10 mm isotropic: 5.8 mm along the normal); the turned body is suspect at both sizes."""
+    from meshreg.api import fit_quality
+    from meshreg.synth import SynthOptions, body_case
+
+    case = body_case(3, SynthOptions(kind="points", wideness=0.3, yaw_deg=0.0, noise_mm=3.0, n_points=40_000))
+    gt, pts = case.gt.astype(dtype), case.scan.points.astype(dtype)
+    c = gt.mean(0)
+    turned = (gt - c) @ np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]], dtype).T + c
+    small = lambda x: (x - c) * 0.4 + c
+    full, child = fit_quality(gt, pts, "anny"), fit_quality(small(gt), small(pts), "anny")
+    assert not full["suspect"] and not child["suspect"], (full, child)
+    assert abs(child["relative_score"] - full["relative_score"]) < 0.02 and child["fit_score_mm"] < 0.45 * full["fit_score_mm"]
+    assert fit_quality(turned, pts, "anny")["suspect"] and fit_quality(small(turned), small(pts), "anny")["suspect"]
+    assert fit_quality(gt, pts, "anny", partial=True)["suspect"] is False
+    noisy = body_case(5001, SynthOptions(kind="points", wideness=0.35, noise_mm=10.0, n_points=40_000))
+    q = fit_quality(noisy.gt, noisy.scan.points, "anny")
+    assert q["fit_score_mm"] > 15 and not q["suspect"] and 0.9 < q["relative_score"] < 1.1, q
+    assert 5.0 < q["scan_noise_mm"] < 6.5, q
 
 
 def test_fit_quality_means_the_same_on_a_sparse_scan(anny):

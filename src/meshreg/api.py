@@ -179,28 +179,65 @@ def _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings, pr
     return {"template": tmpl, "result": (verts_c, conf, match), "history": history, "align": align_info, "landmarks": lm}
 
 
-SUSPECT_FIT_MM = 15.0  # Anny body: fit_score above this explains the scan poorly (3 mm noise: fits within 13 mm V2V scored 6-13, 40-460 mm off 16-56)
+# A perfect fit's fit_score grows with the body's size (the scan's points are matched to the fit's vertices: 5-6 mm
+# apart on a small child, 13 mm on a large adult) and with the scan's noise. Measured on the true bodies of synthetic
+# scans (40k points, 0-10 mm noise, mean edge 5.9-13.0 mm): PERFECT_EDGE * mean edge + PERFECT_NOISE * scan_noise is
+# 0.93-1.04 of their score. On the 116 full scans of 9 case sets (BENCHMARKS "Session 30") the fits within 15 mm V2V
+# scored 0.66-0.98 of it, the 4 beyond 1.29-1.72; an absolute 15 mm had missed one (6022, 182 mm) while a perfect fit
+# of a large adult scores 13-14 mm at 3 mm noise.
+PERFECT_EDGE = 0.92
+PERFECT_NOISE = 0.68
+NOISE_CAP_MM = 6.0  # scan_noise counted at most this (about 10 mm of scanner noise): a fit off the scan cannot excuse itself
+SUSPECT_RELATIVE = 1.15  # full scans: fit_score above this multiple of a perfect fit's is suspect
+SUSPECT_BODY_RELATIVE = 1.6  # ... or the hybrid's Anny body's (before NICP) above this (good fits 0.66-1.46, the 4 misses 1.62-2.74)
+SUSPECT_RELATIVE_VIEW = 1.3  # single views, whose hidden side scores too (48 views: within 30 mm 0.95-2.47, beyond 1.46-3.02)
 
 
-SUSPECT_BODY_MM = 20.0  # the hybrid's Anny body (before NICP) on a full scan: its fit_score above this is suspect too (see fit_quality)
+def scan_noise(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> float:
+    """The scan's noise across its surface (m; the standard deviation along the normal) as a fit (V, 3) with
+    faces (F, 3) sees it: the median distance of points (N, 3) to the tangent plane of their nearest vertex,
+    those within 3 mean edges, over 0.6745 (a normal distribution's median absolute value). A noise-free scan
+    of the true body gives 0.4-0.9 mm (the planes' own error), 3 mm of isotropic noise 1.8-2.0 (1.73 across)."""
+    from meshreg import geometry
+
+    normals = geometry.vertex_normals(vertices, faces)
+    d, j = cKDTree(vertices).query(points, workers=-1)
+    across = np.abs(np.einsum("ij,ij->i", points - vertices[j], normals[j]))
+    near = d < 3.0 * geometry.mean_edge_length(vertices, faces)
+    return float(np.median(across[near]) / 0.6745) if near.any() else float("nan")
 
 
-def fit_quality(vertices: np.ndarray, points: np.ndarray, template_name: str, body_score: float | None = None) -> dict:
+def fit_quality(vertices: np.ndarray, points: np.ndarray, template_name: str, body_score: float | None = None,
+                partial: bool = False) -> dict:
     """The report's ``fit_quality``: ``fit_score_mm`` (:func:`fit_score`, canonical mm, less what a
-    scan sparser than ``SCORE_POINTS`` adds: :func:`sampling_excess`) and, on the Anny body template
-    (the one it is calibrated for), ``suspect``: the fit explains the scan poorly. Without that
-    correction a perfect fit scored 18-20 mm on a 2,000-point scan (suspect) against 10-12 at 40,000.
-    ``body_score``: the hybrid's refined Anny body's raw fit_score (m) on a full scan, before NICP
-    brings it onto the surface; corrected alike (``body_score_mm``), above ``SUSPECT_BODY_MM`` the fit
-    is suspect too: NICP can lay a body that is wrong in places onto the scan (measured: fresh 8004,
-    254 mm off, scored 13.9 mm after NICP and 22.4 before it)."""
+    scan sparser than ``SCORE_POINTS`` adds: :func:`sampling_excess`; without that correction a perfect fit
+    scored 18-20 mm on a 2,000-point scan against 10-12 at 40,000). ``body_score``: the hybrid's refined
+    Anny body's raw fit_score (m) on a full scan, before NICP brings it onto the surface, corrected alike
+    (``body_score_mm``): NICP can lay a body that is wrong in places onto the scan.
+
+    On the Anny body template (the one it is calibrated for): ``perfect_fit_mm``, what a perfect fit of this
+    body scores on this scan (``PERFECT_EDGE`` times its mean edge, the body's size, plus ``PERFECT_NOISE``
+    times :func:`scan_noise`, ``scan_noise_mm``), ``relative_score`` (``fit_score_mm`` over it) and
+    ``suspect``: the fit explains the scan poorly (``relative_score`` above ``SUSPECT_RELATIVE``, or the body's
+    above ``SUSPECT_BODY_RELATIVE``; on a ``partial`` (single-view) scan above ``SUSPECT_RELATIVE_VIEW``)."""
     excess = _scan_index(points)[1]
     score = 1000.0 * (fit_score(vertices, points) - excess)
     out = {"fit_score_mm": round(score, 2)}
     if body_score is not None:
         out["body_score_mm"] = round(1000.0 * (body_score - excess), 2)
     if template_name == "anny":
-        out["suspect"] = bool(score > SUSPECT_FIT_MM or out.get("body_score_mm", 0.0) > SUSPECT_BODY_MM)
+        from meshreg import body, geometry
+
+        faces = body.faces()
+        noise = min(1000.0 * scan_noise(vertices, faces, points), NOISE_CAP_MM)
+        noise = NOISE_CAP_MM if np.isnan(noise) else noise
+        perfect = float(PERFECT_EDGE * 1000.0 * geometry.mean_edge_length(vertices, faces) + PERFECT_NOISE * noise)
+        out.update({"scan_noise_mm": round(float(noise), 2), "perfect_fit_mm": round(perfect, 2),
+                    "relative_score": round(score / max(perfect, 1e-9), 3)})
+        if partial:
+            out["suspect"] = bool(score > SUSPECT_RELATIVE_VIEW * perfect)
+        else:
+            out["suspect"] = bool(score > SUSPECT_RELATIVE * perfect or out.get("body_score_mm", 0.0) > SUSPECT_BODY_RELATIVE * perfect)
     return out
 
 
@@ -297,9 +334,18 @@ def _finish(scan, frame, tmpl, target, verts_c, conf, match, method, history, ti
             "removed_points": target.removed,
             "normals_flipped": bool(target.normals_flipped),
             "landmarks": 0 if lm is None else int(len(lm[0])),
-            "fit_quality": fit_quality(verts_c, target.points, tmpl.name, _body_score(align_info)),
+            "fit_quality": fit_quality(verts_c, target.points, tmpl.name, _body_score(align_info), _is_partial(align_info, target)),
         },
     )
+
+
+def _is_partial(align_info: dict, target) -> bool:
+    """Whether the scan is a single view: as the hybrid judged it, else by its normals' one-sidedness."""
+    from meshreg.methods.hybrid import PARTIAL_SIDEDNESS, one_sidedness
+
+    if "scores_are" in align_info:
+        return align_info["scores_are"] == "view_score"
+    return target.normals is not None and one_sidedness(target.normals) > PARTIAL_SIDEDNESS
 
 
 def _body_score(align_info: dict) -> float | None:

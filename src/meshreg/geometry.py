@@ -33,6 +33,12 @@ def unique_edges(faces: np.ndarray) -> np.ndarray:
     return np.stack([keys // n, keys % n], 1)
 
 
+def mean_edge_length(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """The mean length of a mesh's (V, 3), (F, 3) distinct edges, in the vertices' units."""
+    e = unique_edges(faces)
+    return float(np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1).mean()) if len(e) else 0.0
+
+
 def boundary_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     """(n_vertices,) bool: vertices on an edge used by exactly one face."""
     keys, n = _edge_keys(faces)
