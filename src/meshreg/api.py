@@ -207,6 +207,18 @@ def scan_noise(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> f
     return float(np.median(across[near]) / 0.6745) if near.any() else float("nan")
 
 
+def perfect_fit(vertices: np.ndarray, points: np.ndarray) -> tuple[float, float]:
+    """(mm, mm): what a perfect fit of the Anny body whose fit is ``vertices`` (V, 3) scores on points (N, 3),
+    ``PERFECT_EDGE`` times its mean edge plus ``PERFECT_NOISE`` times :func:`scan_noise` (at most
+    ``NOISE_CAP_MM``), and that noise."""
+    from meshreg import body, geometry
+
+    faces = body.faces()
+    noise = 1000.0 * scan_noise(vertices, faces, points)
+    noise = NOISE_CAP_MM if not noise <= NOISE_CAP_MM else noise
+    return float(PERFECT_EDGE * 1000.0 * geometry.mean_edge_length(vertices, faces) + PERFECT_NOISE * noise), float(noise)
+
+
 def fit_quality(vertices: np.ndarray, points: np.ndarray, template_name: str, body_score: float | None = None,
                 partial: bool = False) -> dict:
     """The report's ``fit_quality``: ``fit_score_mm`` (:func:`fit_score`, canonical mm, less what a
@@ -226,13 +238,8 @@ def fit_quality(vertices: np.ndarray, points: np.ndarray, template_name: str, bo
     if body_score is not None:
         out["body_score_mm"] = round(1000.0 * (body_score - excess), 2)
     if template_name == "anny":
-        from meshreg import body, geometry
-
-        faces = body.faces()
-        noise = min(1000.0 * scan_noise(vertices, faces, points), NOISE_CAP_MM)
-        noise = NOISE_CAP_MM if np.isnan(noise) else noise
-        perfect = float(PERFECT_EDGE * 1000.0 * geometry.mean_edge_length(vertices, faces) + PERFECT_NOISE * noise)
-        out.update({"scan_noise_mm": round(float(noise), 2), "perfect_fit_mm": round(perfect, 2),
+        perfect, noise = perfect_fit(vertices, points)
+        out.update({"scan_noise_mm": round(noise, 2), "perfect_fit_mm": round(perfect, 2),
                     "relative_score": round(score / max(perfect, 1e-9), 3)})
         if partial:
             out["suspect"] = bool(score > SUSPECT_RELATIVE_VIEW * perfect)
