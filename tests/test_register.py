@@ -307,3 +307,19 @@ def test_fit_score_sees_points_changed_in_place():
     d_sf, _ = cKDTree(v).query(p)
     d_fs = np.sort(cKDTree(p).query(v)[0])[:80]
     assert fit_score(v, p) == pytest.approx(d_sf.mean() + d_fs.mean(), rel=1e-12) != before
+
+
+def test_suspect_warning_is_one_line_with_the_relative_score(capsys):
+    """``meshreg register``'s warning on a suspect fit: one stderr line naming the score, its multiple of a
+    perfect fit's and the threshold of the scan's kind; nothing for a fit that is not suspect."""
+    from meshreg.cli import warn_if_suspect
+
+    class Reg:
+        info = {"fit_quality": {"fit_score_mm": 13.6, "perfect_fit_mm": 8.4, "relative_score": 1.62, "single_view": True, "suspect": True}}
+
+    warn_if_suspect(Reg)
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "1.62x" in err and "single view" in err, err
+    Reg.info["fit_quality"].update(single_view=False, suspect=False)
+    warn_if_suspect(Reg)
+    assert capsys.readouterr().err == ""

@@ -181,16 +181,16 @@ def _nicp_pipeline(tmpl, target, lm, opts, seed, progress, deadline, timings, pr
 
 # A perfect fit's fit_score grows with the body's size (the scan's points are matched to the fit's vertices: 5-6 mm
 # apart on a small child, 13 mm on a large adult) and with the scan's noise. Measured on the true bodies of synthetic
-# scans (40k points, 0-10 mm noise, mean edge 5.9-13.0 mm): PERFECT_EDGE * mean edge + PERFECT_NOISE * scan_noise is
-# 0.93-1.04 of their score. On the 116 full scans of 9 case sets (BENCHMARKS "Session 30") the fits within 15 mm V2V
-# scored 0.66-0.98 of it, the 4 beyond 1.29-1.72; an absolute 15 mm had missed one (6022, 182 mm) while a perfect fit
-# of a large adult scores 13-14 mm at 3 mm noise.
+# scans (40k points, 0-10 mm noise, mean edge 5.9-13.0 mm; benchmarks/perfect_fit_eval.py): PERFECT_EDGE * mean edge +
+# PERFECT_NOISE * scan_noise is 0.92-1.04 of their score. On the 116 full scans of 9 case sets (BENCHMARKS "Session 30")
+# the fits within 15 mm V2V scored at most 0.98 of it, the 4 beyond 1.22-1.63 (an absolute 15 mm missed 6022, 182 mm,
+# scoring 13.6), while a perfect fit of a large adult scores 13-14 mm at 3 mm noise and 16 at 10 mm.
 PERFECT_EDGE = 0.92
 PERFECT_NOISE = 0.68
 NOISE_CAP_MM = 6.0  # scan_noise counted at most this (about 10 mm of scanner noise): a fit off the scan cannot excuse itself
 SUSPECT_RELATIVE = 1.15  # full scans: fit_score above this multiple of a perfect fit's is suspect
-SUSPECT_BODY_RELATIVE = 1.6  # ... or the hybrid's Anny body's (before NICP) above this (good fits 0.66-1.46, the 4 misses 1.62-2.74)
-SUSPECT_RELATIVE_VIEW = 1.3  # single views, whose hidden side scores too (48 views: within 30 mm 0.95-2.47, beyond 1.46-3.02)
+SUSPECT_BODY_RELATIVE = 1.6  # ... or the hybrid's Anny body's (before NICP) above this (good fits up to 1.46; the 4 misses 1.54-2.35, all caught above)
+SUSPECT_RELATIVE_VIEW = 1.3  # single views, whose hidden side scores too (48 views: within 30 mm 0.95-2.47, the 13 beyond 1.46-3.12)
 
 
 def scan_noise(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> float:
@@ -231,7 +231,7 @@ def fit_quality(vertices: np.ndarray, points: np.ndarray, template_name: str, bo
     body scores on this scan (``PERFECT_EDGE`` times its mean edge, the body's size, plus ``PERFECT_NOISE``
     times :func:`scan_noise`, ``scan_noise_mm``), ``relative_score`` (``fit_score_mm`` over it) and
     ``suspect``: the fit explains the scan poorly (``relative_score`` above ``SUSPECT_RELATIVE``, or the body's
-    above ``SUSPECT_BODY_RELATIVE``; on a ``partial`` (single-view) scan above ``SUSPECT_RELATIVE_VIEW``)."""
+    above ``SUSPECT_BODY_RELATIVE``; on a ``partial`` (single-view) scan, ``single_view``, above ``SUSPECT_RELATIVE_VIEW``)."""
     excess = _scan_index(points)[1]
     score = 1000.0 * (fit_score(vertices, points) - excess)
     out = {"fit_score_mm": round(score, 2)}
@@ -240,7 +240,7 @@ def fit_quality(vertices: np.ndarray, points: np.ndarray, template_name: str, bo
     if template_name == "anny":
         perfect, noise = perfect_fit(vertices, points)
         out.update({"scan_noise_mm": round(noise, 2), "perfect_fit_mm": round(perfect, 2),
-                    "relative_score": round(score / max(perfect, 1e-9), 3)})
+                    "relative_score": round(score / max(perfect, 1e-9), 3), "single_view": bool(partial)})
         if partial:
             out["suspect"] = bool(score > SUSPECT_RELATIVE_VIEW * perfect)
         else:

@@ -239,8 +239,12 @@ def warn_if_suspect(reg) -> None:
     q = reg.info.get("fit_quality", {})
     if q.get("suspect"):
         body = f", its body {q['body_score_mm']:.0f} mm before NICP" if "body_score_mm" in q else ""
+        from meshreg.api import SUSPECT_RELATIVE, SUSPECT_RELATIVE_VIEW
+
+        limit = f"a single view is flagged above {SUSPECT_RELATIVE_VIEW:g}x" if q.get("single_view") else \
+            f"good fits score up to ~1.0x, flagged above {SUSPECT_RELATIVE:g}x"
         print(f"warning: the fit explains the scan poorly (fit score {q['fit_score_mm']:.1f} mm{body}, {q['relative_score']:.2f}x a"
-              f" perfect fit's {q['perfect_fit_mm']:.1f} mm on this scan; good fits of full scans score up to ~1.0x):"
+              f" perfect fit's {q['perfect_fit_mm']:.1f} mm on this scan; {limit}):"
               " the pose is probably wrong in places; check the overlay (--png/--html)", file=sys.stderr)
 
 
