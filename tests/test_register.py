@@ -311,15 +311,18 @@ def test_fit_score_sees_points_changed_in_place():
 
 def test_suspect_warning_is_one_line_with_the_relative_score(capsys):
     """``meshreg register``'s warning on a suspect fit: one stderr line naming the score, its multiple of a
-    perfect fit's and the threshold of the scan's kind; nothing for a fit that is not suspect."""
-    from meshreg.cli import warn_if_suspect
+    perfect fit's and the threshold of the scan's kind; nothing for a fit that is not suspect. The HTML
+    report's title says the same."""
+    from meshreg.cli import _html_title, warn_if_suspect
 
     class Reg:
+        method = "hybrid"
         info = {"fit_quality": {"fit_score_mm": 13.6, "perfect_fit_mm": 8.4, "relative_score": 1.62, "single_view": True, "suspect": True}}
 
     warn_if_suspect(Reg)
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "1.62x" in err and "single view" in err, err
+    assert "SUSPECT" in _html_title(Reg) and "1.62x a perfect fit" in _html_title(Reg)
     Reg.info["fit_quality"].update(single_view=False, suspect=False)
     warn_if_suspect(Reg)
-    assert capsys.readouterr().err == ""
+    assert capsys.readouterr().err == "" and _html_title(Reg) == "meshreg hybrid - fit score 13.6 mm, 1.62x a perfect fit's"

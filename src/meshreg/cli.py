@@ -442,7 +442,18 @@ def write_registration(reg, out, report=None, png=None, forbid=(), html=None, sc
             vals = 1.0 - reg.confidence if values is None else values
             write_html(html, sc.points @ up.T, _z_up(reg), reg.faces, vals, label or "1 - confidence",
                        vmax=1.0 if values is None else vmax, correspondences=reg.correspondences,
-                       title=f"meshreg {reg.method}", forbid=forbid)
+                       title=_html_title(reg), forbid=forbid)
+
+
+def _html_title(reg) -> str:
+    """The HTML report's title: the method and, where measured, the fit's quality (``info['fit_quality']``)."""
+    q = reg.info.get("fit_quality", {})
+    title = f"meshreg {reg.method}"
+    if "relative_score" in q:
+        title += f" - fit score {q['fit_score_mm']:.1f} mm, {q['relative_score']:.2f}x a perfect fit's"
+    elif "fit_score_mm" in q:
+        title += f" - fit score {q['fit_score_mm']:.1f} mm"
+    return title + (" - SUSPECT: the pose is probably wrong in places" if q.get("suspect") else "")
 
 
 def _z_up(reg):
