@@ -61,8 +61,10 @@
    and explains the scan about as well.
 7. On a full scan whose result is ``suspect`` (:func:`meshreg.api.fit_quality`), steps 3-6 run again
    with L-BFGS started afresh every round (session 20's refinement: on bodies far off the kept
-   curvature converges elsewhere, not always nearer; measured on 71 full scans, BENCHMARKS "Session 21")
-   and the result explaining the scan better is kept (``second_opinion`` in the report).
+   curvature converges elsewhere, not always nearer; measured on 71 full scans, BENCHMARKS "Session 21"),
+   and from the first run's repaired body each swap is refined fully (:func:`swaps_refined`: the repair's
+   quick ranking can hide a swap that explains the scan far better; a result of it that is still suspect
+   is dropped); the result explaining the scan best is kept (``second_opinion`` in the report).
 """
 from __future__ import annotations
 
@@ -316,6 +318,28 @@ def check_swaps(params, score: float, target, opts, deadline, judge, head: bool)
     return params, score, kept + more
 
 
+def swaps_refined(params, score: float, target, opts, deadline, judge):
+    """The second opinion's last try on a suspect full scan: each swap (``SWAPS``) refined fully, not ranked by a quick
+    refinement first (measured on held-out wide 6022, its repaired body scoring 17.1 mm, 184 mm V2V: swapped legs
+    quick-scored 19.1, refined fully 10.7 mm, 2.1 mm V2V; BENCHMARKS "Session 30"); the best kept if it explains the
+    scan better by ``REPAIR_MIN_GAIN``, then the resets (``RESETS``, one pass, as after a kept swap in
+    :func:`check_swaps`). Returns (params, score, moves kept; empty when none)."""
+    from meshreg import anny_fit
+
+    best = None
+    for name in SWAPS:
+        deadline.check("the full swaps")
+        full = anny_fit.refine_to_scan(limb_move(params, name, opts, deadline), target.points, None, None, opts, deadline,
+                                       target.normals, border=target.border, outward=target.outward)
+        s = judge(full.vertices(canonical=True))
+        if best is None or s < best[0]:
+            best = (s, full, name)
+    if best[0] >= (1.0 - REPAIR_MIN_GAIN) * score:
+        return params, score, []
+    params, score, more = repair_limbs(best[1], best[0], target, opts, deadline, (RESETS,), 1, judge)
+    return params, score, [best[2] + " (refined fully)"] + more
+
+
 def start_score(model, points: np.ndarray, tmpl) -> float:
     """How well LVD's first view, explained by Anny (steps 1-2), fits points (N, 3): ``fit_score``
     (m). Used to test a scan's up axis (:func:`meshreg.api.register`, ``up="auto"``)."""
@@ -346,20 +370,32 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     if info["scores_are"] != "fit_score" or not fit_quality(fit["result"][0], target.points, "anny")["suspect"]:
         return fit
     if progress:
-        print("hybrid: the fit is suspect: refining again with L-BFGS started afresh every round ...", file=sys.stderr, flush=True)
+        print("hybrid: the fit is suspect: refining again with L-BFGS started afresh every round, and its swaps refined fully ...",
+              file=sys.stderr, flush=True)
     t, other_timings = time.perf_counter(), {}
     other = _run(tmpl, target, model, opts, lm, seed, progress, deadline, other_timings, cache, keep=False)
+    swapped = _run(tmpl, target, model, opts, lm, seed, progress, deadline, other_timings, cache, keep=True, full_swaps=True)
     timings["second_opinion"] = time.perf_counter() - t
-    scores = [fit_score(f["result"][0], target.points) for f in (fit, other)]
-    chosen = int(scores[1] < scores[0])
+    # a swap moves whole limbs' correspondences: kept only where the result is no longer suspect (measured on sparse
+    # 7110: its legs swapped scored 12.9 mm against 19.8 after NICP, 111.5 mm V2V against 22.0, its body still suspect)
+    rejected = swapped is not None and fit_quality(swapped["result"][0], target.points, "anny", swapped["align"]["anny_body_score"])["suspect"]
+    if rejected:
+        swapped = None
+    names = ("kept_curvature", "afresh", "full_swaps")
+    fits = [fit, other, swapped]
+    scores = [fit_score(f["result"][0], target.points) if f is not None else float("inf") for f in fits]
+    chosen = int(np.argmin(scores))
     second = {"kept_curvature_score": round(scores[0], 5), "afresh_score": round(scores[1], 5),
-              "chosen": ("kept_curvature", "afresh")[chosen], "afresh_limb_repairs": other["align"].get("limb_repairs")}
-    fit = (fit, other)[chosen]
+              "full_swaps_score": round(scores[2], 5) if swapped is not None else None,
+              "chosen": names[chosen], "afresh_limb_repairs": other["align"].get("limb_repairs"),
+              "full_swaps_limb_repairs": swapped["align"].get("limb_repairs") if swapped is not None else None,
+              "full_swaps_rejected": bool(rejected)}
+    fit = fits[chosen]
     fit["align"]["second_opinion"] = second
     return fit
 
 
-def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache, keep):
+def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache, keep, full_swaps=False):
     """Steps 1-6 of the module's description; ``cache``: of LVD's views (degrees ->
     prediction, explained body) that a second run reuses; ``keep``: ``scan_keep_curvature`` on full
     scans."""
@@ -415,32 +451,44 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
             timings["anny_refine"] = timings.get("anny_refine", 0.0) + time.perf_counter() - t
         return fits[best][4]
 
-    try_views(VIEWS[0])
-    if min(rough.values()) > GOOD_FIT:  # LVD may have confused front and back
-        try_views(VIEWS[1])
-    body_score, params, body_v = refine_best()
-    if rough["body"] > FALLBACK_SCORE:  # LVD's start looks wrong: ask it from two more directions
-        try_views(VIEWS[2])
+    state = cache.get(("body", keep))  # the repaired body of an earlier run with the same refinement
+    if state is None:
+        try_views(VIEWS[0])
+        if min(rough.values()) > GOOD_FIT:  # LVD may have confused front and back
+            try_views(VIEWS[1])
         body_score, params, body_v = refine_best()
-    # full scans: crossed or bent-back limbs? (the swaps are tried on every full scan: refined this
-    # far, crossed legs explain the scan almost as well as the truth.) Single views (whose score
-    # cannot judge limbs): the fitted head often turns with LVD's errors on a view from behind, so it is
-    # retried at rest
-    t = time.perf_counter()
-    limbs = not partial and body_score > REPAIR_SCORE
-    head = partial or body_score > HEAD_REPAIR_SCORE
-    if progress and limbs:
-        print(f"hybrid: the fitted body explains the scan poorly (fit score {body_score * 1000:.1f} mm): "
-              "repairing its limbs (up to ~1 min) ...", file=sys.stderr, flush=True)
-    if limbs:
-        params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, judge=judge, slack=REPAIR_SLACK,
-                                                   min_gain=REPAIR_MIN_GAIN)
-    elif partial:
-        params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, ((HEAD_RESET,), SINGLE_VIEW_RESETS), 1, judge)
-    else:
-        params, body_score, repairs = check_swaps(params, body_score, target, fo, deadline, judge, head)
+        if rough["body"] > FALLBACK_SCORE:  # LVD's start looks wrong: ask it from two more directions
+            try_views(VIEWS[2])
+            body_score, params, body_v = refine_best()
+        # full scans: crossed or bent-back limbs? (the swaps are tried on every full scan: refined this
+        # far, crossed legs explain the scan almost as well as the truth.) Single views (whose score
+        # cannot judge limbs): the fitted head often turns with LVD's errors on a view from behind, so it is
+        # retried at rest
+        t = time.perf_counter()
+        limbs = not partial and body_score > REPAIR_SCORE
+        head = partial or body_score > HEAD_REPAIR_SCORE
+        if progress and limbs:
+            print(f"hybrid: the fitted body explains the scan poorly (fit score {body_score * 1000:.1f} mm): "
+                  "repairing its limbs (up to ~1 min) ...", file=sys.stderr, flush=True)
+        if limbs:
+            params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, judge=judge, slack=REPAIR_SLACK,
+                                                       min_gain=REPAIR_MIN_GAIN)
+        elif partial:
+            params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, ((HEAD_RESET,), SINGLE_VIEW_RESETS), 1, judge)
+        else:
+            params, body_score, repairs = check_swaps(params, body_score, target, fo, deadline, judge, head)
+        body_v = params.vertices(canonical=True)
+        timings["limb_repair" if limbs else "head_repair" if head else "swap_check"] = time.perf_counter() - t
+        cache[("body", keep)] = state = (params, body_score, repairs, dict(fits), dict(rough))
+    params, body_score, repairs, fits, rough = state
+    if full_swaps:  # the second opinion's last try: each swap refined fully (its quick ranking can hide it)
+        t = time.perf_counter()
+        params, body_score, more = swaps_refined(params, body_score, target, fo, deadline, judge)
+        timings["full_swaps"] = time.perf_counter() - t
+        if not more:
+            return None
+        repairs = repairs + more
     body_v = params.vertices(canonical=True)
-    timings["limb_repair" if limbs else "head_repair" if head else "swap_check"] = time.perf_counter() - t
     t = time.perf_counter()
     start = tmpl.with_vertices(body_v)
     short = dataclasses.replace(opts, stiffness=tuple(opts.stiffness[SKIP_LEVELS:]) or opts.stiffness)
