@@ -164,8 +164,8 @@ def test_register_default_is_hybrid_end_to_end():
 
 def test_suspect_full_scan_gets_a_second_opinion(monkeypatch):
     """A full scan whose hybrid result is ``suspect`` is registered again with L-BFGS started afresh
-    every round (the refinement before session 21), reusing LVD's views, and from its first body with each
-    swap refined fully (None where no swap explains the scan better); the result explaining the scan best is
+    every round (the refinement before session 21), reusing LVD's views, and from its first body with the flip
+    and each swap refined fully (None where none explains the scan better); the result explaining the scan best is
     kept (here the first result is declared suspect; measured on the case sets: sparse 7110 20.6 -> 5.8 mm
     and fresh 8001 21.9 -> 5.3 mm by the afresh run, held-out 6022 182.5 -> 2.1 by the full swaps)."""
     from meshreg import api, register
@@ -179,9 +179,9 @@ def test_suspect_full_scan_gets_a_second_opinion(monkeypatch):
     monkeypatch.setattr(infer, "predict", lambda *a, **k: lvd_runs.append(1) or predict(*a, **k))
     reg = register(body_case(78, SynthOptions(kind="points", n_points=20_000)).scan)
     second = reg.info["prealign"]["second_opinion"]
-    scores = (second["kept_curvature_score"], second["afresh_score"], second["full_swaps_score"] or np.inf)
-    assert np.isfinite(scores[:2]).all() and second["chosen"] == ("kept_curvature", "afresh", "full_swaps")[int(np.argmin(scores))], second
-    assert (second["full_swaps_score"] is None) == (second["full_swaps_limb_repairs"] is None), second
+    scores = (second["kept_curvature_score"], second["afresh_score"], second["full_moves_score"] or np.inf)
+    assert np.isfinite(scores[:2]).all() and second["chosen"] == ("kept_curvature", "afresh", "full_moves")[int(np.argmin(scores))], second
+    assert (second["full_moves_score"] is None) == (second["full_moves_limb_repairs"] is None), second
     assert "second_opinion" in reg.timings and len(lvd_runs) == len(reg.info["prealign"]["anny_fit_scores"])  # views reused
     assert hybrid.FULL_SCAN_REFINEMENT["scan_keep_curvature"]
 

@@ -62,9 +62,10 @@
 7. On a full scan whose result is ``suspect`` (:func:`meshreg.api.fit_quality`), steps 3-6 run again
    with L-BFGS started afresh every round (session 20's refinement: on bodies far off the kept
    curvature converges elsewhere, not always nearer; measured on 71 full scans, BENCHMARKS "Session 21"),
-   and from the first run's repaired body each swap is refined fully (:func:`swaps_refined`: the repair's
-   quick ranking can hide a swap that explains the scan far better; a result of it that is still suspect
-   is dropped); the result explaining the scan best is kept (``second_opinion`` in the report).
+   and the first run's repaired body is tried facing the other way and with its legs, and its arms, swapped,
+   each refined fully (:func:`moves_refined_fully`: the repair's quick ranking can hide a move that explains
+   the scan far better; a result of it that is still suspect is dropped); the result explaining the scan
+   best is kept (``second_opinion`` in the report).
 """
 from __future__ import annotations
 
@@ -318,17 +319,18 @@ def check_swaps(params, score: float, target, opts, deadline, judge, head: bool)
     return params, score, kept + more
 
 
-def swaps_refined(params, score: float, target, opts, deadline, judge):
-    """The second opinion's last try on a suspect full scan: each swap (``SWAPS``) refined fully, not ranked by a quick
-    refinement first (measured on held-out wide 6022, its repaired body scoring 17.1 mm, 184 mm V2V: swapped legs
-    quick-scored 19.1, refined fully 10.7 mm, 2.1 mm V2V; BENCHMARKS "Session 30"); the best kept if it explains the
-    scan better by ``REPAIR_MIN_GAIN``, then the resets (``RESETS``, one pass, as after a kept swap in
-    :func:`check_swaps`). Returns (params, score, moves kept; empty when none)."""
+def moves_refined_fully(params, score: float, target, opts, deadline, judge):
+    """The second opinion's last try on a suspect full scan: the facing flipped and each swap (``FLIP``, ``SWAPS``)
+    refined fully, not ranked by a quick refinement first (measured on held-out wide 6022, its repaired body scoring
+    17.1 mm, 184 mm V2V: swapped legs quick-scored 19.1, refined fully 10.7 mm, 2.1 mm V2V; on dev wide 6020 the flip
+    24.4 -> 12.4 mm, 292 -> 47 mm V2V; BENCHMARKS "Session 30"); the best kept if it explains the scan better by
+    ``REPAIR_MIN_GAIN``, then the resets (``RESETS``, one pass, as after a kept swap in :func:`check_swaps`).
+    Returns (params, score, moves kept; empty when none)."""
     from meshreg import anny_fit
 
     best = None
-    for name in SWAPS:
-        deadline.check("the full swaps")
+    for name in (FLIP,) + SWAPS:
+        deadline.check("the fully refined moves")
         full = anny_fit.refine_to_scan(limb_move(params, name, opts, deadline), target.points, None, None, opts, deadline,
                                        target.normals, border=target.border, outward=target.outward)
         s = judge(full.vertices(canonical=True))
@@ -370,35 +372,36 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     if info["scores_are"] != "fit_score" or not fit_quality(fit["result"][0], target.points, "anny")["suspect"]:
         return fit
     if progress:
-        print("hybrid: the fit is suspect: refining again with L-BFGS started afresh every round, and its swaps refined fully ...",
+        print("hybrid: the fit is suspect: refining again with L-BFGS started afresh every round, and its flip and swaps fully ...",
               file=sys.stderr, flush=True)
     t, other_timings = time.perf_counter(), {}
     other = _run(tmpl, target, model, opts, lm, seed, progress, deadline, other_timings, cache, keep=False)
-    swapped = _run(tmpl, target, model, opts, lm, seed, progress, deadline, other_timings, cache, keep=True, full_swaps=True)
+    swapped = _run(tmpl, target, model, opts, lm, seed, progress, deadline, other_timings, cache, keep=True, full_moves=True)
     timings["second_opinion"] = time.perf_counter() - t
-    # a swap moves whole limbs' correspondences: kept only where the result is no longer suspect (measured on sparse
+    # a flip or swap moves whole limbs' correspondences: kept only where the result is no longer suspect (measured on sparse
     # 7110: its legs swapped scored 12.9 mm against 19.8 after NICP, 111.5 mm V2V against 22.0, its body still suspect)
     rejected = swapped is not None and fit_quality(swapped["result"][0], target.points, "anny", swapped["align"]["anny_body_score"])["suspect"]
     if rejected:
         swapped = None
-    names = ("kept_curvature", "afresh", "full_swaps")
+    names = ("kept_curvature", "afresh", "full_moves")
     fits = [fit, other, swapped]
     scores = [fit_score(f["result"][0], target.points) if f is not None else float("inf") for f in fits]
     chosen = int(np.argmin(scores))
     second = {"kept_curvature_score": round(scores[0], 5), "afresh_score": round(scores[1], 5),
-              "full_swaps_score": round(scores[2], 5) if swapped is not None else None,
+              "full_moves_score": round(scores[2], 5) if swapped is not None else None,
               "chosen": names[chosen], "afresh_limb_repairs": other["align"].get("limb_repairs"),
-              "full_swaps_limb_repairs": swapped["align"].get("limb_repairs") if swapped is not None else None,
-              "full_swaps_rejected": bool(rejected)}
+              "full_moves_limb_repairs": swapped["align"].get("limb_repairs") if swapped is not None else None,
+              "full_moves_rejected": bool(rejected)}
     fit = fits[chosen]
     fit["align"]["second_opinion"] = second
     return fit
 
 
-def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache, keep, full_swaps=False):
+def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache, keep, full_moves=False):
     """Steps 1-6 of the module's description; ``cache``: of LVD's views (degrees ->
-    prediction, explained body) that a second run reuses; ``keep``: ``scan_keep_curvature`` on full
-    scans."""
+    prediction, explained body, and the repaired body of each ``keep``) that a second run reuses; ``keep``:
+    ``scan_keep_curvature`` on full scans; ``full_moves``: the repaired body is tried with the moves of
+    :func:`moves_refined_fully` (None when none is kept)."""
     from meshreg import anny_fit, body
     from meshreg.api import _nicp_pipeline, fit_score, run_nicp, view_score
 
@@ -481,10 +484,10 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
         timings["limb_repair" if limbs else "head_repair" if head else "swap_check"] = time.perf_counter() - t
         cache[("body", keep)] = state = (params, body_score, repairs, dict(fits), dict(rough))
     params, body_score, repairs, fits, rough = state
-    if full_swaps:  # the second opinion's last try: each swap refined fully (its quick ranking can hide it)
+    if full_moves:  # the second opinion's last try: the flip and each swap refined fully (their quick ranking can hide one)
         t = time.perf_counter()
-        params, body_score, more = swaps_refined(params, body_score, target, fo, deadline, judge)
-        timings["full_swaps"] = time.perf_counter() - t
+        params, body_score, more = moves_refined_fully(params, body_score, target, fo, deadline, judge)
+        timings["full_moves"] = time.perf_counter() - t
         if not more:
             return None
         repairs = repairs + more
