@@ -193,17 +193,18 @@ SUSPECT_BODY_RELATIVE = 1.6  # ... or the hybrid's Anny body's (before NICP) abo
 SUSPECT_RELATIVE_VIEW = 1.3  # single views, whose hidden side scores too (48 views: within 30 mm 0.95-2.47, the 13 beyond 1.46-3.12)
 
 
-def scan_noise(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> float:
+def scan_noise(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, edge: float | None = None) -> float:
     """The scan's noise across its surface (m; the standard deviation along the normal) as a fit (V, 3) with
     faces (F, 3) sees it: the median distance of points (N, 3) to the tangent plane of their nearest vertex,
     those within 3 mean edges, over 0.6745 (a normal distribution's median absolute value). A noise-free scan
-    of the true body gives 0.4-0.9 mm (the planes' own error), 3 mm of isotropic noise 1.8-2.0 (1.73 across)."""
+    of the true body gives 0.4-0.9 mm (the planes' own error), 3 mm of isotropic noise 1.8-2.0 (1.73 across).
+    ``edge``: the fit's mean edge length if known (:func:`meshreg.geometry.mean_edge_length`)."""
     from meshreg import geometry
 
     normals = geometry.vertex_normals(vertices, faces)
     d, j = cKDTree(vertices).query(points, workers=-1)
     across = np.abs(np.einsum("ij,ij->i", points - vertices[j], normals[j]))
-    near = d < 3.0 * geometry.mean_edge_length(vertices, faces)
+    near = d < 3.0 * (geometry.mean_edge_length(vertices, faces) if edge is None else edge)
     return float(np.median(across[near]) / 0.6745) if near.any() else float("nan")
 
 
@@ -214,9 +215,10 @@ def perfect_fit(vertices: np.ndarray, points: np.ndarray) -> tuple[float, float]
     from meshreg import body, geometry
 
     faces = body.faces()
-    noise = 1000.0 * scan_noise(vertices, faces, points)
+    edge = geometry.mean_edge_length(vertices, faces)
+    noise = 1000.0 * scan_noise(vertices, faces, points, edge)
     noise = NOISE_CAP_MM if not noise <= NOISE_CAP_MM else noise
-    return float(PERFECT_EDGE * 1000.0 * geometry.mean_edge_length(vertices, faces) + PERFECT_NOISE * noise), float(noise)
+    return float(PERFECT_EDGE * 1000.0 * edge + PERFECT_NOISE * noise), float(noise)
 
 
 def fit_quality(vertices: np.ndarray, points: np.ndarray, template_name: str, body_score: float | None = None,

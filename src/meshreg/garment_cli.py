@@ -15,6 +15,7 @@ import numpy as np
 
 def add_parser(sub, parser_class) -> None:
     from meshreg.cli import UNITS
+
     g = sub.add_parser("garment", help="garments: register to a body, transfer skinning, re-pose; synthetic garments; bench")
     gs = g.add_subparsers(dest="garment_command", required=True, parser_class=parser_class)
     s = gs.add_parser("synth", help="a synthetic garment on a random Anny body, with ground truth")

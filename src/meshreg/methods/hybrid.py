@@ -220,6 +220,15 @@ def folded_resets(params) -> tuple:
     return tuple(m for m in RESETS if turn(m) >= RESET_MIN_DEG)
 
 
+def refined_on_scan(params, target, opts, deadline, stop=None):
+    """``params`` refined on the scan's surface from where it stands (:func:`meshreg.anny_fit.refine_to_scan`, no
+    correspondences): the repair's refinement of a moved body."""
+    from meshreg import anny_fit
+
+    return anny_fit.refine_to_scan(params, target.points, None, None, opts, deadline, target.normals, stop=stop,
+                                   border=target.border, outward=target.outward)
+
+
 def repair_limbs(params, score: float, target, opts, deadline, stages=None, passes: int = REPAIR_PASSES, judge=None,
                  slack: float = 1.0, min_gain: float = 0.0):
     """Repair of a refined body that explains the scan poorly: in each stage every move
@@ -238,7 +247,6 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
     first pass the best move is refined fully when its quick score is below ``slack`` times the body's
     (in later passes when below it); ``min_gain``: it is kept when its full score is below
     ``1 - min_gain`` times the body's. Returns (params, its score, names of the moves kept)."""
-    from meshreg import anny_fit
     from meshreg.api import fit_score
 
     judge = judge or (lambda v: fit_score(v, target.points))
@@ -255,15 +263,14 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
                 if k and name == FLIP:  # flipping back later would undo it
                     continue
                 deadline.check("the limb repair")
-                moved = anny_fit.refine_to_scan(limb_move(params, name, quick, deadline), target.points, None, None,
-                                                quick, deadline, target.normals, stop=hopeless, border=target.border, outward=target.outward)
+                moved = refined_on_scan(limb_move(params, name, quick, deadline), target, quick, deadline, stop=hopeless)
                 if len(moved.info["scan_refinement"]) < quick.scan_rounds:  # dropped as hopeless
                     continue
                 s = judge(moved.vertices(canonical=True))
                 if best is None or s < best[0]:
                     best = (s, moved, name)
             if best is not None and best[0] < (slack if k == 0 else 1.0) * score:  # (nearly) better refined quickly: refine it fully
-                full = anny_fit.refine_to_scan(best[1], target.points, None, None, opts, deadline, target.normals, border=target.border, outward=target.outward)
+                full = refined_on_scan(best[1], target, opts, deadline)
                 s = judge(full.vertices(canonical=True))
                 if s < (1.0 - min_gain) * score:
                     params, score = full, s
@@ -326,13 +333,10 @@ def moves_refined_fully(params, score: float, target, opts, deadline, judge):
     24.4 -> 12.4 mm, 292 -> 47 mm V2V; BENCHMARKS "Session 30"); the best kept if it explains the scan better by
     ``REPAIR_MIN_GAIN``, then the resets (``RESETS``, one pass, as after a kept swap in :func:`check_swaps`).
     Returns (params, score, moves kept; empty when none)."""
-    from meshreg import anny_fit
-
     best = None
     for name in (FLIP,) + SWAPS:
         deadline.check("the fully refined moves")
-        full = anny_fit.refine_to_scan(limb_move(params, name, opts, deadline), target.points, None, None, opts, deadline,
-                                       target.normals, border=target.border, outward=target.outward)
+        full = refined_on_scan(limb_move(params, name, opts, deadline), target, opts, deadline)
         s = judge(full.vertices(canonical=True))
         if best is None or s < best[0]:
             best = (s, full, name)
@@ -480,7 +484,6 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
             params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, ((HEAD_RESET,), SINGLE_VIEW_RESETS), 1, judge)
         else:
             params, body_score, repairs = check_swaps(params, body_score, target, fo, deadline, judge, head)
-        body_v = params.vertices(canonical=True)
         timings["limb_repair" if limbs else "head_repair" if head else "swap_check"] = time.perf_counter() - t
         cache[("body", keep)] = state = (params, body_score, repairs, dict(fits), dict(rough))
     params, body_score, repairs, fits, rough = state
