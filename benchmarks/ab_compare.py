@@ -1,7 +1,7 @@
 """Two copies of meshreg on the same cases, interleaved: case 1 by A, then by B, then case 2 ... (one
 at a time; this 2-core machine's speed drifts, so timings taken minutes apart do not compare).
 
-    .venv/bin/python benchmarks/ab_compare.py A_DIR B_DIR [--set full|single|wide] [--json OUT]
+    .venv/bin/python benchmarks/ab_compare.py A_DIR B_DIR [--set full|single|wide] [--seeds A,B] [--json OUT]
 
 A_DIR and B_DIR each hold a ``meshreg`` package (a snapshot: ``mkdir /tmp/a && git archive REV src/meshreg |
 tar -x -C /tmp/a && mv /tmp/a/src/meshreg /tmp/a/``). Each runs in its own long-lived process (started and
@@ -37,6 +37,7 @@ def main():
     ap.add_argument("a")
     ap.add_argument("b")
     ap.add_argument("--set", default="full")
+    ap.add_argument("--seeds", help="comma-separated: only these cases of the set")
     ap.add_argument("--json")
     args = ap.parse_args()
     here = os.path.dirname(os.path.abspath(__file__))
@@ -51,7 +52,10 @@ def main():
         while procs[key].stdout.readline().strip() != "ready":  # one warm-up at a time
             pass
     rows = []
+    only = None if not args.seeds else {int(x) for x in args.seeds.split(",")}
     for name, _, seed in case_list(args.set):
+        if only is not None and seed not in only:
+            continue
         row = {"case": name, "seed": seed}
         for key, p in procs.items():
             p.stdin.write(json.dumps([name, seed]) + "\n")

@@ -564,6 +564,35 @@ def test_repair_flips_a_body_fitted_facing_backwards():
     assert labels[body.mirror_bones()[labels.index("upperleg01.L")]] == "upperleg01.R"
 
 
+def test_repair_turns_round_an_upper_body_fitted_facing_backwards():
+    """A body whose upper body alone was fitted facing the wrong way (the spine twisted round on the hips, the
+    arms on each other's side, as a front-to-back confusion of LVD above the hips leaves it; fresh wide 8004)
+    is put right by the repair's upper-body turn: it explains the scan better and is nearer the truth."""
+    from meshreg import anny_fit, body
+    from meshreg.anny_params import AnnyParams
+    from meshreg.api import fit_score
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+
+    p = AnnyParams.neutral()  # a leg forward, one arm out, the other down: not left-right symmetric
+    labels = body.bone_labels()
+    p.pose[labels.index("upperleg01.L")] = [-0.7, 0.0, 0.0]
+    p.pose[labels.index("upperarm01.R")] = [0.0, 0.6, 0.0]
+    p.pose[labels.index("upperarm01.L")] = [0.0, 0.0, -0.5]
+    truth = p.vertices(canonical=True)
+    scan = _vertex_scan(truth)
+    opts = anny_fit.FitOptions(scan_rounds=4)
+    twisted = hybrid.limb_move(p, hybrid.UPPER_FLIP, opts, Deadline())  # the wrong upper body, on the true skeleton
+    twisted = anny_fit.refine_to_scan(twisted, scan.points, None, None, opts, Deadline(), scan.normals)
+    s_twisted = fit_score(twisted.vertices(canonical=True), scan.points)
+    fixed, score, kept = hybrid.repair_limbs(twisted, s_twisted, scan, opts, Deadline(), stages=((hybrid.UPPER_FLIP,),), passes=2)
+    err = lambda params, part=None: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1)[
+        slice(None) if part is None else body.vertex_parts() == body.PART_NAMES.index(part)].mean()
+    assert kept == [hybrid.UPPER_FLIP] and score < 0.7 * s_twisted, (kept, score, s_twisted)
+    assert err(twisted, "head") > 0.05 and err(fixed, "head") < 0.02, (err(fixed, "head"), err(twisted, "head"))
+    assert err(fixed) < 0.05 * err(twisted), (err(fixed), err(twisted), score, s_twisted)  # measured 7 mm, from 345
+
+
 def test_head_repair_on_a_single_view():
     """A body fitted with its head turned (as it often is on a single view seen from behind, where
     LVD is weakest) has its head put back at rest and refined on the visible side alone: it

@@ -33,7 +33,9 @@
    scan poorly (``REPAIR_SCORE``), it is repaired
    (:func:`repair_limbs`): first the facing flipped (``FLIP``: LVD's gross failures on wide poses
    put the body front-to-back; measured on 18 wide scans, 464.5 -> 25.2, 397.1 -> 10.9 and 323.4 ->
-   67.8 mm), then the legs, or the arms, swapped left for right (crossed limbs), then a lower leg, forearm or whole
+   67.8 mm) or, the better of the two, its upper body alone turned round (``UPPER_FLIP``: the confusion above the hips
+   only; measured on fresh wide 8004, 254.2 -> 1.9 mm, BENCHMARKS "Session 31"), then the legs, or the arms,
+   swapped left for right (crossed limbs), then a lower leg, forearm or whole
    arm put back at rest (a knee or elbow bent the wrong way; an arm fitted far from its place: measured on
    fresh wide 8002, 109.2 -> 7.9 mm, BENCHMARKS "Session 20"), then the neck and head turned the other way
    (``HEAD_MIRROR``) or put back at rest (``HEAD_STAGE``), again while a pass keeps a move; a move
@@ -137,6 +139,8 @@ def lvd_view(model, points: np.ndarray, tmpl, degrees: float):
 
 
 FLIP = "facing flipped"  # the repair's first stage (first pass only): the body facing the other way on the fitted skeleton
+UPPER_FLIP = "upper body turned round"  # ... and its rival there: the spine and all above it facing the other way, the legs kept
+UPPER_TOP = "spine05"  # the upper body's top bone (the lowest of the spine: all of it, the neck, head and arms lie below it)
 SWAPS = ("legs swapped", "arms swapped")  # its second
 RESETS = ("lower leg.L at rest", "lower leg.R at rest", "forearm.L at rest", "forearm.R at rest", "arm.L at rest",
           "arm.R at rest")  # its third (the whole leg at rest measured too, session 20: never kept, 3-9 s more a scan)
@@ -144,7 +148,7 @@ SINGLE_VIEW_RESETS = RESETS[2:]  # the single views' second stage: the forearms 
 HEAD_RESET = "head at rest"  # the single views' first move: the neck and head (and the eyes) at rest
 HEAD_MIRROR = "head turned the other way"  # the neck and head's turn and tilt mirrored left for right
 HEAD_STAGE = (HEAD_MIRROR, HEAD_RESET)  # the full scans' fourth stage, and their only one from HEAD_REPAIR_SCORE up to REPAIR_SCORE
-STAGES = ((FLIP,), SWAPS, RESETS, HEAD_STAGE)
+STAGES = ((FLIP, UPPER_FLIP), SWAPS, RESETS, HEAD_STAGE)
 HEAD_BONES = ("neck01", "neck02", "neck03", "head")
 RESET_TOP = {"lower leg.L at rest": "lowerleg01.L", "lower leg.R at rest": "lowerleg01.R", "forearm.L at rest": "lowerarm01.L",
              "forearm.R at rest": "lowerarm01.R", "arm.L at rest": "upperarm01.L", "arm.R at rest": "upperarm01.R",
@@ -178,7 +182,10 @@ def facing_turned(params):
 def limb_move(params, name: str, opts, deadline):
     """The body ``params`` changed by one repair move: the facing flipped (``FLIP``: a body facing the
     other way fitted to the fitted skeleton with left and right exchanged, which is where a
-    front-to-back confusion of LVD puts the true skeleton), a swap (the legs', or the arms', vertices
+    front-to-back confusion of LVD puts the true skeleton), the upper body turned round (``UPPER_FLIP``: the
+    spine, neck, head and arms fitted to the fitted skeleton above the hips with left and right exchanged,
+    started at rest, the hips and legs kept: LVD confused front and back above the hips alone, the fitted
+    upper body twisted round on legs that are right), a swap (the legs', or the arms', vertices
     (V, 3) sent where their mirror vertices are, the pose restarted from a per-bone Procrustes on
     those targets so that no local minimum has to be crossed, then fitted), or a bone and every bone
     below it put back at rest (``RESET_TOP``: a knee or elbow, or with ``HEAD_RESET`` the neck), or
@@ -189,6 +196,14 @@ def limb_move(params, name: str, opts, deadline):
     if name == FLIP:
         target = params.joints(canonical=True)[body.mirror_bones()]
         return anny_fit.fit_joints(facing_turned(params), target, opts, deadline=deadline)
+    if name == UPPER_FLIP:  # the fitted upper skeleton with left and right exchanged, the spine and arms started at rest
+        upper = descendants(UPPER_TOP)
+        joints = params.joints(canonical=True)
+        target = joints.copy()
+        target[upper] = joints[body.mirror_bones()[upper]]
+        start = dataclasses.replace(params, pose=params.pose.copy())
+        start.pose[upper] = 0.0
+        return anny_fit.fit_joints(start, target, opts, deadline=deadline)
     if name in SWAPS:
         parts, names = body.vertex_parts(), body.PART_NAMES
         group = ("legs", "feet") if name.startswith("legs") else ("arms", "hands")
@@ -260,7 +275,7 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
                 continue
             best = None
             for name in stage:
-                if k and name == FLIP:  # flipping back later would undo it
+                if k and name in (FLIP, UPPER_FLIP):  # flipping back later would undo it
                     continue
                 deadline.check("the limb repair")
                 moved = refined_on_scan(limb_move(params, name, quick, deadline), target, quick, deadline, stop=hopeless)
