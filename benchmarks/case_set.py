@@ -1,7 +1,7 @@
 """The hybrid on a fixed set of synthetic cases, V2V and seconds per case: the set used to judge a change
 to the hybrid (it is chaotic: a change is judged on many cases, not one).
 
-    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|depth|booth|sparse|scenes|fresh|meshes|poses|reversed] [--seeds A,B] [--json OUT]
+    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|depth|booth|sparse|scenes|fresh|unseen|meshes|poses|reversed|mixed] [--seeds A,B] [--json OUT]
 
 Cases are :mod:`lvd_eval`'s (3 mm noise, any facing, 40k points): ``full``: the 9 held-out full scans
 (rest, everyday, wide; seeds 5000+) and the wide scans of the dev seeds 6000-6400 (15); ``single``: the
@@ -12,7 +12,8 @@ scans (2k / 5k / 10k points on everyday poses, 5k on wide, 3k at rest; seeds 710
 poses (seeds 7100-7102) with a floor and 3,000 stray points, in millimetres 2 m off the origin, without
 normals, and remeshed; ``fresh``: 8 wide poses (seeds 8000-8007) and 4 between everyday and wide
 (wideness 0.6, seeds 8100-8103), 40k points, 3 mm noise, any facing, first run in session 20 (no rule
-was tuned on them before); ``meshes``: 12 mesh scans (everyday and wide poses, seeds 7300-7302, 3 mm
+was tuned on them before); ``unseen``: the same for 8 wide poses (seeds 8200-8207) and 4 of the widest (wideness 1,
+seeds 8300-8303), first run in session 31; ``meshes``: 12 mesh scans (everyday and wide poses, seeds 7300-7302, 3 mm
 noise), remeshed as ``scenes``' (``mesh_detail`` 1, ~33k triangles) and as a dense scanner's mesh
 (``mesh_detail`` 3, ~530k triangles 1.4 mm across, under 3 mm noise: its faces' normals nearly random), first run in session 25;
 ``depth``: ``single``'s bodies, poses and views seen by a pinhole camera (a depth sensor) 2 m from the body's centre
@@ -67,6 +68,10 @@ def case_list(which: str) -> list:
     elif which == "fresh":  # first run in session 20, after the rules above were set: 8 wide poses, 4 between
         base = SynthOptions(kind="points", n_points=40_000, noise_mm=3.0, yaw_deg=None)
         out += [(f"fresh_w{w:g}", dataclasses.replace(base, wideness=w), s) for w, s0, n in ((0.8, 8000, 8), (0.6, 8100, 4))
+                for s in range(s0, s0 + n)]
+    elif which == "unseen":  # first run in session 31, after the rules above were set: 8 wide poses, 4 of the widest
+        base = SynthOptions(kind="points", n_points=40_000, noise_mm=3.0, yaw_deg=None)
+        out += [(f"unseen_w{w:g}", dataclasses.replace(base, wideness=w), s) for w, s0, n in ((0.8, 8200, 8), (1.0, 8300, 4))
                 for s in range(s0, s0 + n)]
     elif which == "scenes":
         base = SynthOptions(kind="points", n_points=40_000, wideness=0.35, noise_mm=3.0, yaw_deg=None)
