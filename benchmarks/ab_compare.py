@@ -42,7 +42,7 @@ def main():
     args = ap.parse_args()
     here = os.path.dirname(os.path.abspath(__file__))
     sys.path.insert(0, here)
-    from case_set import case_list, summarise
+    from case_set import selected, summarise
 
     procs = {}
     for key, root in (("a", args.a), ("b", args.b)):
@@ -52,10 +52,7 @@ def main():
         while procs[key].stdout.readline().strip() != "ready":  # one warm-up at a time
             pass
     rows = []
-    only = None if not args.seeds else {int(x) for x in args.seeds.split(",")}
-    for name, _, seed in case_list(args.set):
-        if only is not None and seed not in only:
-            continue
+    for name, _, seed in selected(args.set, args.seeds):
         row = {"case": name, "seed": seed}
         for key, p in procs.items():
             p.stdin.write(json.dumps([name, seed]) + "\n")

@@ -99,6 +99,12 @@ def case_list(which: str) -> list:
     return out
 
 
+def selected(which: str, seeds: str | None = None) -> list:
+    """:func:`case_list` of a set, only the cases whose seed is in ``seeds`` (comma-separated) when given."""
+    only = None if not seeds else {int(x) for x in seeds.split(",")}
+    return [c for c in case_list(which) if only is None or c[2] in only]
+
+
 def inward(scan, mixed: bool = False):
     """The scan with its normals pointing inward: a mesh's faces wound the other way, a point cloud's
     normals negated; ``mixed``: a mesh's faces each wound at random (seeded)."""
@@ -156,10 +162,7 @@ def main():
     args = ap.parse_args()
     warm_up()
     rows = []
-    only = None if not args.seeds else {int(x) for x in args.seeds.split(",")}
-    for name, opts, seed in case_list(args.set):
-        if only is not None and seed not in only:
-            continue
+    for name, opts, seed in selected(args.set, args.seeds):
         row = run_case(name, opts, seed, args.as_is)
         rows.append(row)
         print(seed, name, row["v2v_mean_mm"], row["seconds"], row["limb_repairs"], flush=True)
