@@ -593,6 +593,37 @@ def test_repair_turns_round_an_upper_body_fitted_facing_backwards():
     assert err(fixed) < 0.05 * err(twisted), (err(fixed), err(twisted), score, s_twisted)  # measured 7 mm, from 345
 
 
+def test_repair_points_a_limb_fitted_far_from_its_points_at_them():
+    """A body fitted with an arm hanging at its side where the truth's is raised (the arm held by the torso's
+    points it lies on, its own points explained by nothing; unseen wide 8203) has that arm pointed at the
+    points it leaves unexplained (``REACHES``): the move is kept, the score drops and the arm comes near the
+    truth. A body that explains the whole scan gets no such move."""
+    from meshreg import anny_fit, body
+    from meshreg.anny_params import AnnyParams
+    from meshreg.api import fit_score
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+
+    labels = body.bone_labels()
+    p = AnnyParams.neutral()
+    p.pose[labels.index("upperleg01.R")] = [-0.5, 0.0, 0.0]
+    p.pose[labels.index("upperarm01.L")] = [0.0, -1.4, 0.0]  # raised above the shoulder
+    truth = p.vertices(canonical=True)
+    scan = _vertex_scan(truth)
+    opts = anny_fit.FitOptions(scan_rounds=4)
+    assert all(hybrid.limb_move(p, m, opts, Deadline(), scan.points) is None for m in hybrid.REACHES)
+    hanging = AnnyParams.neutral()
+    hanging.pose[:] = p.pose
+    hanging.pose[labels.index("upperarm01.L")] = [0.0, 0.6, 0.0]  # down along the torso
+    hanging = anny_fit.refine_to_scan(hanging, scan.points, None, None, opts, Deadline(), scan.normals)
+    s_hanging = fit_score(hanging.vertices(canonical=True), scan.points)
+    fixed, score, kept = hybrid.repair_limbs(hanging, s_hanging, scan, opts, Deadline(), stages=(hybrid.REACHES,), passes=1)
+    arm = np.isin(body.vertex_parts(), [body.PART_NAMES.index("arms"), body.PART_NAMES.index("hands")])
+    err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1)[arm].mean()
+    assert kept == ["arm.L to the unexplained points"] and score < 0.7 * s_hanging, (kept, score, s_hanging)
+    assert err(fixed) < 0.2 * err(hanging), (err(fixed), err(hanging))  # measured 11 mm, from 322 (score 70.0 -> 6.5 mm)
+
+
 def test_head_repair_on_a_single_view():
     """A body fitted with its head turned (as it often is on a single view seen from behind, where
     LVD is weakest) has its head put back at rest and refined on the visible side alone: it

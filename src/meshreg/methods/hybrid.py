@@ -37,7 +37,9 @@
    only; measured on fresh wide 8004, 254.2 -> 1.9 mm, BENCHMARKS "Session 31"), then the legs, or the arms,
    swapped left for right (crossed limbs), then a lower leg, forearm or whole
    arm put back at rest (a knee or elbow bent the wrong way; an arm fitted far from its place: measured on
-   fresh wide 8002, 109.2 -> 7.9 mm, BENCHMARKS "Session 20"), then the neck and head turned the other way
+   fresh wide 8002, 109.2 -> 7.9 mm, BENCHMARKS "Session 20"), then a whole arm or leg pointed at the scan's
+   points the body leaves unexplained within its reach (``REACHES``: a limb fitted far from its points, held
+   there by the points it lies on; unseen wide 8203, BENCHMARKS "Session 32"), then the neck and head turned the other way
    (``HEAD_MIRROR``) or put back at rest (``HEAD_STAGE``), again while a pass keeps a move; a move
    that explains the scan better (by ``REPAIR_MIN_GAIN``) replaces the body, and in the first pass a
    move quick-ranked within ``REPAIR_SLACK`` of the body is refined fully to see. From ``HEAD_REPAIR_SCORE`` up to
@@ -66,7 +68,8 @@
    curvature converges elsewhere, not always nearer; measured on 71 full scans, BENCHMARKS "Session 21"),
    and the first run's repaired body is tried facing the other way and with its legs, and its arms, swapped,
    each refined fully (:func:`moves_refined_fully`: the repair's quick ranking can hide a move that explains
-   the scan far better; a result of it that is still suspect is dropped); the result explaining the scan
+   the scan far better), then the resets and the limbs pointed at the unexplained points (a result of it that
+   is still suspect is dropped); the result explaining the scan
    best is kept (``second_opinion`` in the report).
 """
 from __future__ import annotations
@@ -147,8 +150,16 @@ RESETS = ("lower leg.L at rest", "lower leg.R at rest", "forearm.L at rest", "fo
 SINGLE_VIEW_RESETS = RESETS[2:]  # the single views' second stage: the forearms and whole arms at rest (BENCHMARKS "Session 26")
 HEAD_RESET = "head at rest"  # the single views' first move: the neck and head (and the eyes) at rest
 HEAD_MIRROR = "head turned the other way"  # the neck and head's turn and tilt mirrored left for right
-HEAD_STAGE = (HEAD_MIRROR, HEAD_RESET)  # the full scans' fourth stage, and their only one from HEAD_REPAIR_SCORE up to REPAIR_SCORE
-STAGES = ((FLIP, UPPER_FLIP), SWAPS, RESETS, HEAD_STAGE)
+HEAD_STAGE = (HEAD_MIRROR, HEAD_RESET)  # the full scans' last stage, and their only one from HEAD_REPAIR_SCORE up to REPAIR_SCORE
+# the repair's fourth stage: a whole arm or leg pointed straight at the scan's points that the body leaves unexplained within
+# its reach (a limb fitted far from its points, which no reset puts back: unseen wide 8203, BENCHMARKS "Session 32")
+REACHES = ("arm.L to the unexplained points", "arm.R to the unexplained points", "leg.L to the unexplained points",
+           "leg.R to the unexplained points")
+REACH_CHAIN = {REACHES[0]: ("upperarm01.L", "wrist.L"), REACHES[1]: ("upperarm01.R", "wrist.R"),
+               REACHES[2]: ("upperleg01.L", "foot.L"), REACHES[3]: ("upperleg01.R", "foot.R")}  # move -> (top bone, end bone)
+REACH_MIN_SHARE = 0.01  # a reach move runs only where at least this share of the scan's points is unexplained within the limb's reach
+REACH_MARGIN = 0.1  # metres beyond the limb's length (a hand or foot) that count as within its reach
+STAGES = ((FLIP, UPPER_FLIP), SWAPS, RESETS, REACHES, HEAD_STAGE)
 HEAD_BONES = ("neck01", "neck02", "neck03", "head")
 RESET_TOP = {"lower leg.L at rest": "lowerleg01.L", "lower leg.R at rest": "lowerleg01.R", "forearm.L at rest": "lowerarm01.L",
              "forearm.R at rest": "lowerarm01.R", "arm.L at rest": "upperarm01.L", "arm.R at rest": "upperarm01.R",
@@ -179,8 +190,8 @@ def facing_turned(params):
     return out
 
 
-def limb_move(params, name: str, opts, deadline):
-    """The body ``params`` changed by one repair move: the facing flipped (``FLIP``: a body facing the
+def limb_move(params, name: str, opts, deadline, points: np.ndarray | None = None):
+    """The body ``params`` changed by one repair move (None where it does not apply): the facing flipped (``FLIP``: a body facing the
     other way fitted to the fitted skeleton with left and right exchanged, which is where a
     front-to-back confusion of LVD puts the true skeleton), the upper body turned round (``UPPER_FLIP``: the
     spine, neck, head and arms fitted to the fitted skeleton above the hips with left and right exchanged,
@@ -190,9 +201,12 @@ def limb_move(params, name: str, opts, deadline):
     those targets so that no local minimum has to be crossed, then fitted), or a bone and every bone
     below it put back at rest (``RESET_TOP``: a knee or elbow, or with ``HEAD_RESET`` the neck), or
     the neck and head turned the other way (``HEAD_MIRROR``: on wide poses LVD's fitted head is often
-    turned as much the wrong way as the truth is the right way)."""
+    turned as much the wrong way as the truth is the right way), or a limb pointed at the scan's unexplained
+    points (``REACHES``, :func:`reach_move`; needs the scan's ``points`` (N, 3), canonical metres)."""
     from meshreg import anny_fit, body
 
+    if name in REACHES:
+        return reach_move(params, name, points, opts, deadline)
     if name == FLIP:
         target = params.joints(canonical=True)[body.mirror_bones()]
         return anny_fit.fit_joints(facing_turned(params), target, opts, deadline=deadline)
@@ -220,6 +234,44 @@ def limb_move(params, name: str, opts, deadline):
         return out
     out.pose[descendants(RESET_TOP[name])] = 0.0
     return out
+
+
+def reach_move(params, name: str, points: np.ndarray, opts, deadline):
+    """The limb of ``name`` (``REACH_CHAIN``: its top and end bones) pointed straight from its top joint at the
+    mean of the scan's points (N, 3) that the body leaves unexplained (farther than ``SCAN_REACH`` from
+    every body vertex) within the limb's reach (its length and ``REACH_MARGIN``): the limb started at rest,
+    its bones from the top to the end placed on that line at their rest distances, those below the end (a
+    hand's, a foot's) carried with it, then the body fitted to that skeleton (:func:`meshreg.anny_fit.fit_joints`).
+    None when fewer than ``REACH_MIN_SHARE`` of the points are unexplained within reach. A limb fitted far
+    from its points is held there by the scan points it lies on; pointed at the points nobody explains, a
+    refinement can lay it on them."""
+    from scipy.spatial import cKDTree
+
+    from meshreg import anny_fit, body
+    from meshreg.anny_data import anny_data
+
+    labels, parents = list(anny_data().bone_labels), anny_data().bone_parents
+    top, end = (labels.index(b) for b in REACH_CHAIN[name])
+    chain = [end]  # the bones from the end up to the top
+    while chain[-1] != top:
+        chain.append(int(parents[chain[-1]]))
+    start = dataclasses.replace(params, pose=params.pose.copy())
+    start.pose[descendants(labels[top])] = 0.0
+    rest = start.joints(canonical=True)  # the limb straight, at rest, on the fitted body
+    length = np.linalg.norm(rest[end] - rest[top])
+    far = cKDTree(params.vertices(canonical=True)).query(points)[0] > anny_fit.SCAN_REACH
+    unexplained = points[far]
+    unexplained = unexplained[np.linalg.norm(unexplained - rest[top], axis=1) < length + REACH_MARGIN]
+    if len(unexplained) < REACH_MIN_SHARE * len(points):
+        return None
+    way = unexplained.mean(axis=0) - rest[top]
+    way /= max(np.linalg.norm(way), 1e-9)
+    target = rest.copy()
+    for b in chain:
+        target[b] = rest[top] + way * np.linalg.norm(rest[b] - rest[top])
+    below = descendants(labels[end])[1:]
+    target[below] = rest[below] - rest[end] + target[end]
+    return anny_fit.fit_joints(start, target, opts, deadline=deadline)
 
 
 RESET_MIN_DEG = 60.0  # the swap check's resets without a kept swap: only of a limb whose top bone is turned at least this far
@@ -278,7 +330,10 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
                 if k and name in (FLIP, UPPER_FLIP):  # flipping back later would undo it
                     continue
                 deadline.check("the limb repair")
-                moved = refined_on_scan(limb_move(params, name, quick, deadline), target, quick, deadline, stop=hopeless)
+                moved = limb_move(params, name, quick, deadline, target.points)
+                if moved is None:  # the move does not apply to this body
+                    continue
+                moved = refined_on_scan(moved, target, quick, deadline, stop=hopeless)
                 if len(moved.info["scan_refinement"]) < quick.scan_rounds:  # dropped as hopeless
                     continue
                 s = judge(moved.vertices(canonical=True))
@@ -346,8 +401,10 @@ def moves_refined_fully(params, score: float, target, opts, deadline, judge):
     refined fully, not ranked by a quick refinement first (measured on held-out wide 6022, its repaired body scoring
     17.1 mm, 184 mm V2V: swapped legs quick-scored 19.1, refined fully 10.7 mm, 2.1 mm V2V; on dev wide 6020 the flip
     24.4 -> 12.4 mm, 292 -> 47 mm V2V; BENCHMARKS "Session 30"); the best kept if it explains the scan better by
-    ``REPAIR_MIN_GAIN``, then the resets (``RESETS``, one pass, as after a kept swap in :func:`check_swaps`).
-    Returns (params, score, moves kept; empty when none)."""
+    ``REPAIR_MIN_GAIN``, then the resets (``RESETS``, one pass, as after a kept swap in :func:`check_swaps`) and the
+    limbs pointed at the unexplained points (``REACHES``: unseen wide 8203, its flip refined fully and a knee reset
+    scoring 32.5 mm, 172 mm V2V, its left arm fitted far from its points; the left arm pointed at them 14.4 mm,
+    2.4 mm V2V; BENCHMARKS "Session 32"). Returns (params, score, moves kept; empty when none)."""
     best = None
     for name in (FLIP,) + SWAPS:
         deadline.check("the fully refined moves")
@@ -357,7 +414,7 @@ def moves_refined_fully(params, score: float, target, opts, deadline, judge):
             best = (s, full, name)
     if best[0] >= (1.0 - REPAIR_MIN_GAIN) * score:
         return params, score, []
-    params, score, more = repair_limbs(best[1], best[0], target, opts, deadline, (RESETS,), 1, judge)
+    params, score, more = repair_limbs(best[1], best[0], target, opts, deadline, (RESETS, REACHES), 1, judge)
     return params, score, [best[2] + " (refined fully)"] + more
 
 
