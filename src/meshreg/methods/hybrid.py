@@ -52,7 +52,8 @@
    57 mm, one 2.6 mm worse, mean 42.4 -> 35.8 mm; ``limb_repairs`` in the report names it), then a
    forearm or a whole arm put back at rest (``SINGLE_VIEW_RESETS``, judged by ``view_score``: a forearm fitted
    out of the camera's sight where the scan shows it elsewhere; measured on 24 orthographic and 24 depth-camera
-   views: 11 better, by 1.3-48.6 mm, none worse; 5-7 s more a view).
+   views: 11 better, by 1.3-48.6 mm, none worse; 5-7 s more a view), then a limb pointed at the seen points the body
+   leaves unexplained (``REACHES``; measured on the same 48 views: one kept, depth 6531 34.2 -> 12.6 mm, the rest the same).
 5. NICP, started from that posed body with its stiffest levels skipped, brings it onto the surface.
 6. If even the best body explains the scan badly (``FALLBACK_SCORE``), or the fitted pose is
    close to rest (``MILD_POSE_DEG``: there NICP alone from the rest template needs no twist of
@@ -553,7 +554,7 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
             params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, judge=judge, slack=REPAIR_SLACK,
                                                        min_gain=REPAIR_MIN_GAIN)
         elif partial:
-            params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, ((HEAD_RESET,), SINGLE_VIEW_RESETS), 1, judge)
+            params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, ((HEAD_RESET,), SINGLE_VIEW_RESETS, REACHES), 1, judge)
         else:
             params, body_score, repairs = check_swaps(params, body_score, target, fo, deadline, judge, head)
         timings["limb_repair" if limbs else "head_repair" if head else "swap_check"] = time.perf_counter() - t
