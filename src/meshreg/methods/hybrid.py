@@ -248,7 +248,7 @@ def reach_move(params, name: str, points: np.ndarray, opts, deadline):
     refinement can lay it on them."""
     from scipy.spatial import cKDTree
 
-    from meshreg import anny_fit, body
+    from meshreg import anny_fit
     from meshreg.anny_data import anny_data
 
     labels, parents = list(anny_data().bone_labels), anny_data().bone_parents
@@ -403,8 +403,8 @@ def moves_refined_fully(params, score: float, target, opts, deadline, judge):
     17.1 mm, 184 mm V2V: swapped legs quick-scored 19.1, refined fully 10.7 mm, 2.1 mm V2V; on dev wide 6020 the flip
     24.4 -> 12.4 mm, 292 -> 47 mm V2V; BENCHMARKS "Session 30"); the best kept if it explains the scan better by
     ``REPAIR_MIN_GAIN``, then the resets (``RESETS``, one pass, as after a kept swap in :func:`check_swaps`) and the
-    limbs pointed at the unexplained points (``REACHES``: unseen wide 8203, its flip refined fully and a knee reset
-    scoring 32.5 mm, 172 mm V2V, its left arm fitted far from its points; the left arm pointed at them 14.4 mm,
+    limbs pointed at the unexplained points (``REACHES``: unseen wide 8203, session 31's repaired body with its flip
+    refined fully and a knee reset scoring 32.5 mm, 172 mm V2V, its left arm fitted far from its points; the left arm pointed at them 14.4 mm,
     2.4 mm V2V; BENCHMARKS "Session 32"). Returns (params, score, moves kept; empty when none)."""
     best = None
     for name in (FLIP,) + SWAPS:
