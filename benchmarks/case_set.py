@@ -138,10 +138,22 @@ def run_case(name: str, opts, seed: int, as_is: bool = False) -> dict:
     a = reg.info["prealign"]
     unit = UNIT_SCALE[case.meta["units"]]  # metres per unit of the scan (and of the truth)
     return {"case": name, "seed": seed, "v2v_mean_mm": round(metrics.v2v(reg.vertices, case.gt, unit)["v2v_mean_mm"], 2),
+            **covered_v2v(reg, case.gt, scan.points, unit),
             "seconds": round(sec, 1), "limb_repairs": a.get("limb_repairs"), "choice": a.get("hybrid_choice"),
             "timings": {k: round(v, 2) for k, v in reg.timings.items()}, "fit_quality": reg.info.get("fit_quality"),
             "hybrid_scores": a.get("hybrid_scores"), "scores_are": a.get("scores_are"), "one_sidedness": a.get("scan_one_sidedness"),
             "normals_flipped": reg.info.get("normals_flipped"), "lvd_view": a.get("lvd_view"), "second_opinion": a.get("second_opinion"), "anny_fit_scores": a.get("anny_fit_scores"), "anny_body_score": a.get("anny_body_score")}
+
+
+def covered_v2v(reg, gt, points, unit: float) -> dict:
+    """The report's ``covered_share`` and the V2V (mm) over the fit's vertices the scan covers and over the rest
+    (:func:`meshreg.coverage.covered`, on the scan's own points; ``unit``: metres per unit of the scan)."""
+    from meshreg.coverage import covered
+
+    ok = covered(reg.vertices, points, unit=unit)
+    e = np.linalg.norm(reg.vertices - gt, axis=1) * unit * 1000.0
+    return {"covered_share": reg.info["coverage"]["covered_share"], "v2v_covered_mm": round(float(e[ok].mean()), 2) if ok.any() else None,
+            "v2v_uncovered_mm": round(float(e[~ok].mean()), 2) if (~ok).any() else None}
 
 
 def summarise(rows: list) -> dict:
@@ -150,7 +162,9 @@ def summarise(rows: list) -> dict:
     s = np.array([r["seconds"] for r in rows])
     return {"cases": len(rows), "mean_mm": round(float(v.mean()), 2), "median_mm": round(float(np.median(v)), 2),
             "within_15mm": int((v <= 15).sum()), "within_30mm": int((v <= 30).sum()),
-            "median_s": round(float(np.median(s)), 1), "total_s": round(float(s.sum()), 1)}
+            "median_s": round(float(np.median(s)), 1), "total_s": round(float(s.sum()), 1),
+            "median_covered_share": round(float(np.median([r["covered_share"] for r in rows])), 3),
+            "median_covered_mm": round(float(np.median([r["v2v_covered_mm"] for r in rows if r["v2v_covered_mm"] is not None])), 2)}
 
 
 def main():

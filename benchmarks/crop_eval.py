@@ -23,7 +23,9 @@ import time
 
 import numpy as np
 
+from case_set import covered_v2v
 from meshreg.api import register
+from meshreg.coverage import covered
 from meshreg.methods import hybrid
 from meshreg.scan import Scan
 from meshreg.synth import SynthOptions, body_case
@@ -73,12 +75,15 @@ def main():
         d = np.linalg.norm(reg.vertices - case.gt, axis=1) * 1000
         rows.append({"seed": seed, "case": f"w{wideness:g}_{'+' if sign > 0 else '-'}{'xyz'[axis]}{q:g}",
                      "v2v_mean_mm": round(float(d.mean()), 2), "cut_region_mm": round(float(d[hole].mean()), 1),
-                     "cut_vertices": int(hole.sum()), "seconds": round(time.perf_counter() - t, 1),
+                     "cut_vertices": int(hole.sum()), **covered_v2v(reg, case.gt, case.scan.points, 1.0),
+                     "cut_uncovered_share": round(float(np.mean(~covered(reg.vertices[hole], case.scan.points))), 3),
+                     "seconds": round(time.perf_counter() - t, 1),
                      "limb_repairs": reg.info["prealign"].get("limb_repairs"), "fit_quality": reg.info.get("fit_quality")})
         print(rows[-1], flush=True)
     v = np.array([r["v2v_mean_mm"] for r in rows])
     summary = {"cases": len(rows), "mean_mm": round(float(v.mean()), 2), "median_mm": round(float(np.median(v)), 2),
-               "within_15mm": int((v <= 15).sum())}
+               "within_15mm": int((v <= 15).sum()),
+               "median_covered_mm": round(float(np.median([r["v2v_covered_mm"] for r in rows])), 2)}
     print(summary)
     if args.json:
         with open(args.json, "w") as f:

@@ -134,6 +134,8 @@ def test_cli_register_end_to_end(synth_case, tmp_path):
     assert {"prepare", "lvd", "anny_fit", "nicp", "total"} <= set(rep["timings_s"])
     assert rep["settings"]["cpu"]["omp_wait_policy"] in ("active", "passive") and rep["settings"]["cpu"]["torch_threads"] >= 1
     assert (tmp_path / "r.png").stat().st_size > 10_000
+    cov = rep["coverage"]  # a full synthetic scan: the scan covers the whole fit, each side's limbs named apart
+    assert cov["covered_share"] > 0.98 and min(cov["parts"].values()) > 0.9 and {"left hand", "right foot"} <= set(cov["parts"]), cov
 
 
 def test_cli_landmarks(synth_case, tmp_path):

@@ -16,7 +16,7 @@ from pathlib import Path
 from meshreg.errors import MeshregError
 from meshreg.scan import SUPPORTED
 
-SUMMARY_FIELDS = ("scan", "status", "seconds", "mean_confidence", "fit_score_mm", "relative_score", "suspect", "method", "error")
+SUMMARY_FIELDS = ("scan", "status", "seconds", "mean_confidence", "fit_score_mm", "relative_score", "suspect", "covered_share", "method", "error")
 
 
 def find_scans(in_dir) -> list[Path]:
@@ -64,7 +64,8 @@ class Worker:
             q = reg.info.get("fit_quality", {})
             return {"scan": Path(scan).name, "status": "ok", "seconds": round(time.perf_counter() - t, 3),
                     "mean_confidence": round(float(reg.confidence.mean()), 4), "fit_score_mm": q.get("fit_score_mm", ""),
-                    "relative_score": q.get("relative_score", ""), "suspect": q.get("suspect", ""), "method": reg.method, "error": ""}
+                    "relative_score": q.get("relative_score", ""), "suspect": q.get("suspect", ""),
+                    "covered_share": reg.info.get("coverage", {}).get("covered_share", ""), "method": reg.method, "error": ""}
         except MeshregError as exc:
             return {"scan": Path(scan).name, "status": "failed", "seconds": round(time.perf_counter() - t, 3),
                     "mean_confidence": "", "method": method or "", "error": str(exc)}

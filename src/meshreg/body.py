@@ -134,6 +134,23 @@ def vertex_parts() -> np.ndarray:
     return table[dominant]
 
 
+SIDED_PART_NAMES = ("head", "torso", "left arm", "right arm", "left hand", "right hand", "left leg", "right leg",
+                    "left foot", "right foot")
+
+
+@functools.lru_cache(maxsize=1)
+def vertex_sided_parts() -> np.ndarray:
+    """(V,) int index into SIDED_PART_NAMES: :func:`vertex_parts` with the limbs split by side (the
+    subject's left is Anny's ``.L``, at +x, the body facing -y)."""
+    labels = bone_labels()
+    left = np.array([labels[b].endswith(".L") for b in dominant_bones()])
+    parts = vertex_parts()
+    limb = {"arms": "arm", "hands": "hand", "legs": "leg", "feet": "foot"}
+    names = [PART_NAMES[p] if p < 2 else ("left " if l else "right ") + limb[PART_NAMES[p]] for p, l in zip(parts, left)]
+    index = {n: k for k, n in enumerate(SIDED_PART_NAMES)}
+    return np.array([index[n] for n in names])
+
+
 @functools.lru_cache(maxsize=1)
 def mirror_vertices() -> np.ndarray:
     """(V,) the index of each vertex's mirror image across Anny's sagittal plane (x = 0; the rest

@@ -231,7 +231,18 @@ def cmd_register(args) -> int:
         print(f"registered {Path(args.scan).name} -> {args.out}: {len(reg.vertices)} vertices, "
               f"mean confidence {reg.confidence.mean():.2f}, {wall:.1f} s")
     warn_if_suspect(reg)
+    if not args.quiet:
+        note_uncovered(reg)
     return 0
+
+
+def note_uncovered(reg) -> None:
+    """One line on stderr naming what the scan did not measure (``info['coverage']``), where it missed some of the fit."""
+    from meshreg.coverage import note
+
+    line = note(reg.info.get("coverage", {}), reg.info.get("fit_quality", {}).get("single_view", False))
+    if line:
+        print(line, file=sys.stderr)
 
 
 def warn_if_suspect(reg) -> None:
