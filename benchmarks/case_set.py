@@ -147,10 +147,12 @@ def run_case(name: str, opts, seed: int, as_is: bool = False) -> dict:
 
 def covered_v2v(reg, gt, points, unit: float) -> dict:
     """The report's ``covered_share`` and the V2V (mm) over the fit's vertices the scan covers and over the rest
-    (:func:`meshreg.coverage.covered`, on the scan's own points; ``unit``: metres per unit of the scan)."""
+    (:func:`meshreg.coverage.covered` on the scan's own points, Anny's parts in contact not covered, as in the report;
+    ``unit``: metres per unit of the scan)."""
+    from meshreg import body
     from meshreg.coverage import covered
 
-    ok = covered(reg.vertices, points, unit=unit)
+    ok = covered(reg.vertices, points, unit=unit, parts=body.vertex_sided_parts(), faces=body.faces())
     e = np.linalg.norm(reg.vertices - gt, axis=1) * unit * 1000.0
     return {"covered_share": reg.info["coverage"]["covered_share"], "v2v_covered_mm": round(float(e[ok].mean()), 2) if ok.any() else None,
             "v2v_uncovered_mm": round(float(e[~ok].mean()), 2) if (~ok).any() else None}

@@ -24,6 +24,7 @@ import time
 import numpy as np
 
 from case_set import covered_v2v
+from meshreg import body
 from meshreg.api import register
 from meshreg.coverage import covered
 from meshreg.methods import hybrid
@@ -76,7 +77,8 @@ def main():
         rows.append({"seed": seed, "case": f"w{wideness:g}_{'+' if sign > 0 else '-'}{'xyz'[axis]}{q:g}",
                      "v2v_mean_mm": round(float(d.mean()), 2), "cut_region_mm": round(float(d[hole].mean()), 1),
                      "cut_vertices": int(hole.sum()), **covered_v2v(reg, case.gt, case.scan.points, 1.0),
-                     "cut_uncovered_share": round(float(np.mean(~covered(reg.vertices[hole], case.scan.points))), 3),
+                     "cut_uncovered_share": round(float(np.mean(~covered(reg.vertices, case.scan.points, parts=body.vertex_sided_parts(),
+                                                                         faces=body.faces())[hole])), 3),
                      "seconds": round(time.perf_counter() - t, 1),
                      "limb_repairs": reg.info["prealign"].get("limb_repairs"), "fit_quality": reg.info.get("fit_quality")})
         print(rows[-1], flush=True)
