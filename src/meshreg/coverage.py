@@ -10,11 +10,11 @@ A vertex is covered when the nearest target point lies within ``cover_distance``
 sparse scans ``COVER_SPACING`` times the scan's point spacing (the median distance to a point's 8th
 nearest neighbour), so that the gaps between the points of a sparse scan do not count as missing parts
 (measured on the truth of the case sets' scans: every vertex of the 24 full scans covered at 2 cm; on
-2,000-point scans, 8th-neighbour distance 42-46 mm, 1.3-2.5% uncovered at 3 cm and none at that spacing).
+2,000-point scans, 8th-neighbour distance 42-46 mm, 1.3-2.5% uncovered at 3 cm and at most 0.2% at that spacing).
 Where two parts that are not joined touch (a hand on the head), or one lies inside another (a guessed hand laid
 into the torso), a scan point cannot say which of them it measures: with the template's parts and faces, a vertex
 within ``CONTACT`` of a vertex of a part not joined to its own (no shared edge) is not covered either (measured on
-the truth of 87 full scans of 6 case sets: at most 0.2% of the vertices, but 11.5% on sparse 7110, its hands on
+the truth of 72 full scans of 5 case sets: at most 0.2% of the vertices, but 11.5% on sparse 7110, its hands on
 its head; on the fits of cut scans 9202 and 9203, 97% of the guessed right hand, which lay in the body, on
 points of other parts; BENCHMARKS "Session 33"). A fit far off its points leaves its limb uncovered too, but then
 scan points go unexplained and ``fit_quality`` flags it; a limb fitted onto the points of a part it is joined to
