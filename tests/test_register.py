@@ -328,3 +328,30 @@ def test_suspect_warning_is_one_line_with_the_relative_score(capsys):
     Reg.info["fit_quality"].update(single_view=False, suspect=False)
     warn_if_suspect(Reg)
     assert capsys.readouterr().err == "" and _html_title(Reg) == "meshreg hybrid - fit score 13.6 mm, 1.62x a perfect fit's"
+
+
+def test_coarse_template_is_read_back_from_the_cache_as_built(tmp_path, monkeypatch):
+    """The working mesh a process decimated is written to meshreg's cache folder and read back by the next
+    (another Template of the same vertices and faces) exactly as built; a truncated file is built again."""
+    import dataclasses
+
+    import trimesh
+
+    from meshreg.template import CoarseTemplate, Template
+
+    monkeypatch.setenv("MESHREG_CACHE_DIR", str(tmp_path))
+    s = trimesh.creation.icosphere(subdivisions=3)
+    v, f = np.asarray(s.vertices, float), np.asarray(s.faces, np.int64)
+    built = CoarseTemplate.build(Template(v, f), 200)
+    first = Template(v, f).coarse(200)
+    files = list(tmp_path.glob("coarse-*.npz"))
+    assert len(files) == 1
+    again = Template(v.copy(), f.copy()).coarse(200)
+    for field in dataclasses.fields(CoarseTemplate):
+        for c in (first, again):
+            x, y = getattr(built, field.name), getattr(c, field.name)
+            assert x.dtype == y.dtype and np.array_equal(x, y), field.name
+    assert len(list(tmp_path.glob("coarse-*.npz"))) == 1 and Template(v, f).coarse(150) is not None
+    assert len(list(tmp_path.glob("coarse-*.npz"))) == 2  # another size, another file
+    files[0].write_bytes(files[0].read_bytes()[:100])
+    np.testing.assert_array_equal(Template(v, f).coarse(200).embed_bary, built.embed_bary)

@@ -94,9 +94,31 @@ def anny_version() -> str:
         return "unknown"
 
 
+def cache_root() -> str:
+    """meshreg's cache folder: ``$MESHREG_CACHE_DIR``, else ``~/.cache/meshreg``."""
+    return os.environ.get("MESHREG_CACHE_DIR") or os.path.join(os.path.expanduser("~"), ".cache", "meshreg")
+
+
 def cache_path() -> str:
-    root = os.environ.get("MESHREG_CACHE_DIR") or os.path.join(os.path.expanduser("~"), ".cache", "meshreg")
-    return os.path.join(root, f"anny-{anny_version()}-data{FORMAT}.npz")
+    return os.path.join(cache_root(), f"anny-{anny_version()}-data{FORMAT}.npz")
+
+
+def write_cache(path: str, arrays: dict) -> None:
+    """``arrays`` as an .npz at ``path``, atomically (a reader beside us sees no file, the old one or the whole
+    new one); nothing where the folder is not writable (the caller keeps the data in memory)."""
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        fd, tmp = tempfile.mkstemp(suffix=".npz", dir=os.path.dirname(path))
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.savez(f, **arrays)
+            os.chmod(tmp, 0o644)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+    except OSError:
+        pass
 
 
 def build_arrays() -> dict:
@@ -144,17 +166,5 @@ def anny_data() -> AnnyData:
     except Exception:  # missing, truncated or from another format: rebuilt below
         pass
     arrays = build_arrays()
-    try:
-        os.makedirs(os.path.dirname(path), exist_ok=True)
-        fd, tmp = tempfile.mkstemp(suffix=".npz", dir=os.path.dirname(path))
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, format=np.array(FORMAT), **arrays)
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, path)  # atomic: a reader beside us sees the old file or the whole new one
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-    except OSError:
-        pass  # not writable: the data stays in memory
+    write_cache(path, {"format": np.array(FORMAT), **arrays})
     return AnnyData(arrays)

@@ -58,8 +58,11 @@ class Template:
         for every copy made by :meth:`with_vertices` (decimated from the original's positions)."""
         cache = self.__dict__.setdefault("_coarse", {})
         if n_vertices not in cache:
-            cache[n_vertices] = CoarseTemplate.build(self._topology_source(), n_vertices)
+            cache[n_vertices] = CoarseTemplate.cached(self._topology_source(), n_vertices)
         return cache[n_vertices]
+
+
+COARSE_FORMAT = 1  # the layout of CoarseTemplate's cache files (part of their key)
 
 
 @dataclasses.dataclass(eq=False)
@@ -78,6 +81,33 @@ class CoarseTemplate:
     embed_bary: np.ndarray
     source_faces: np.ndarray  # (Vc, 3) full-template triangle holding each coarse vertex
     source_bary: np.ndarray  # (Vc, 3)
+
+    @classmethod
+    def cached(cls, template: Template, n_vertices: int) -> "CoarseTemplate":
+        """:meth:`build`, read from meshreg's cache folder where an earlier process built the same one (the
+        template's vertices, faces and ``n_vertices`` alike; ~0.4 s saved on Anny), else built and written there."""
+        import hashlib
+        import importlib.metadata
+        import os
+
+        from meshreg.anny_data import cache_root, write_cache
+
+        try:  # the decimation's own version: another may decimate otherwise
+            tool = importlib.metadata.version("fast_simplification").encode()
+        except importlib.metadata.PackageNotFoundError:
+            tool = b"?"
+        key = hashlib.sha256(b"%d %d %s " % (COARSE_FORMAT, n_vertices, tool) + np.ascontiguousarray(template.vertices).tobytes()
+                             + np.ascontiguousarray(template.faces).tobytes()).hexdigest()[:24]
+        path = os.path.join(cache_root(), f"coarse-{key}.npz")
+        names = [f.name for f in dataclasses.fields(cls)]
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                return cls(**{k: f[k] for k in names})
+        except Exception:  # missing, truncated or of another layout: built below
+            pass
+        out = cls.build(template, n_vertices)
+        write_cache(path, {k: getattr(out, k) for k in names})
+        return out
 
     @classmethod
     def build(cls, template: Template, n_vertices: int) -> "CoarseTemplate":
