@@ -344,19 +344,9 @@ def _finish(scan, frame, tmpl, target, verts_c, conf, match, method, history, ti
             "normals_flipped": bool(target.normals_flipped),
             "landmarks": 0 if lm is None else int(len(lm[0])),
             "fit_quality": fit_quality(verts_c, target.points, tmpl.name, _body_score(align_info), _is_partial(align_info, target)),
-            "coverage": coverage.coverage(verts_c, target.points, *_parts(tmpl), faces=tmpl.faces),
+            "coverage": coverage.coverage(verts_c, target.points, tmpl.parts, tmpl.part_names, faces=tmpl.faces),
         },
     )
-
-
-def _parts(tmpl) -> tuple:
-    """(parts (V,), their names) of a template for the report's coverage: Anny's with the limbs split by
-    side, a template's own, or (None, ())."""
-    if tmpl.name == "anny":
-        from meshreg import body
-
-        return body.vertex_sided_parts(), body.SIDED_PART_NAMES
-    return (tmpl.parts, tmpl.part_names) if tmpl.parts is not None else (None, ())
 
 
 def _is_partial(align_info: dict, target) -> bool:

@@ -34,14 +34,15 @@ NOTE_TOTAL = 0.02  # ... where at least this share of the whole fit is uncovered
 HIDDEN_SHARE = 0.9  # ... and of a single view's fit, the parts uncovered at least this much (out of sight)
 
 
-def cover_distance(points: np.ndarray, tree: cKDTree | None = None) -> float:
-    """Metres: how near a scan point (N, 3) must lie for a vertex to count as covered."""
+def cover_distance(points: np.ndarray, tree: cKDTree | None = None, unit: float = 1.0) -> float:
+    """How near a scan point (N, 3) must lie for a vertex to count as covered, in the points' units
+    (``unit``: metres per unit; ``tree`` a cKDTree of ``points``)."""
     if len(points) < 9:
-        return COVER_MIN
+        return COVER_MIN / unit
     tree = tree or cKDTree(points)
     sample = points[:: max(1, len(points) // SPACING_SAMPLE)]
     d, _ = tree.query(sample, k=9)
-    return max(COVER_MIN, COVER_SPACING * float(np.median(d[:, 8])))
+    return max(COVER_MIN / unit, COVER_SPACING * float(np.median(d[:, 8])))
 
 
 def covered(vertices: np.ndarray, points: np.ndarray, tree: cKDTree | None = None, unit: float = 1.0,
@@ -52,7 +53,7 @@ def covered(vertices: np.ndarray, points: np.ndarray, tree: cKDTree | None = Non
     ``meshreg.prepare.UNIT_SCALE``), ``tree`` a cKDTree of ``points``."""
     tree = tree or cKDTree(points)
     d, _ = tree.query(vertices, workers=-1)
-    ok = d * unit <= cover_distance(points * unit) if unit != 1.0 else d <= cover_distance(points, tree)
+    ok = d <= cover_distance(points, tree, unit)
     if parts is not None and faces is not None:
         ok &= ~in_contact(vertices, parts, faces, unit)
     return ok

@@ -177,8 +177,8 @@ def _anny_template() -> Template:
             vertices=body.rest_vertices().copy(),
             faces=body.faces(),
             name="anny",
-            parts=body.vertex_parts(),
-            part_names=body.PART_NAMES,
+            parts=body.vertex_sided_parts(),  # the report's coverage per part, the limbs by side
+            part_names=body.SIDED_PART_NAMES,
         )
 
 
