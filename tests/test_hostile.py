@@ -156,14 +156,14 @@ def _seed_files(tmp: Path) -> dict:
         p = tmp / f"p{ext}"
         save_scan(p, pts, normals=pts / np.linalg.norm(pts, axis=1, keepdims=True))
         out[ext] = p.read_bytes()
-    for ext in (".obj", ".off", ".stl", ".glb"):
+    for ext in (".obj", ".off", ".stl", ".glb", ".ply"):
         p = tmp / f"m{ext}"
         save_scan(p, np.asarray(m.vertices), faces=np.asarray(m.faces))
         out["mesh" + ext] = p.read_bytes()
     return out
 
 
-@pytest.mark.parametrize("kind", [".ply", ".xyz", ".csv", ".npy", ".npz", "mesh.obj", "mesh.off", "mesh.stl", "mesh.glb"])
+@pytest.mark.parametrize("kind", [".ply", ".xyz", ".csv", ".npy", ".npz", "mesh.obj", "mesh.off", "mesh.stl", "mesh.glb", "mesh.ply"])
 def test_fuzz_loaders(tmp_path, kind):
     """Mutated valid files: every loader returns a valid Scan or raises MeshregError, nothing else."""
     from hypothesis import HealthCheck, given, settings

@@ -31,6 +31,42 @@ def test_mesh_round_trip(tmp_path, ext):
         assert len(s.faces) == len(f)
 
 
+def test_ply_reader_matches_trimesh(tmp_path, rng):
+    """meshreg's binary PLY reader (:mod:`meshreg.ply`) returns what trimesh's does, on clouds and meshes with
+    extra properties, float64 coordinates and colours; files outside its layout go to trimesh (None)."""
+    from meshreg.ply import read_ply
+    from meshreg.scan import _read_trimesh
+
+    v, f = _mesh()
+    pts = rng.normal(size=(300, 3))
+    colours = rng.integers(0, 255, size=(300, 4), dtype=np.uint8)
+    files = {"mesh": trimesh.Trimesh(v, f, process=False),
+             "mesh64": trimesh.Trimesh(v, f, vertex_colors=rng.integers(0, 255, (len(v), 4), dtype=np.uint8), process=False),
+             "cloud": trimesh.PointCloud(pts, colors=colours)}
+    for name, geom in files.items():
+        p = tmp_path / f"{name}.ply"
+        p.write_bytes(geom.export(file_type="ply", vertex_normal=False) if name != "cloud" else geom.export(file_type="ply"))
+    cloud = tmp_path / "normals.ply"
+    save_scan(cloud, pts, pts / np.linalg.norm(pts, axis=1, keepdims=True))
+    for p in sorted(tmp_path.glob("*.ply")):
+        ours, theirs = read_ply(p), _read_trimesh(p, ".ply")
+        assert ours is not None, p.name
+        for a, b in zip(ours, theirs):
+            assert (a is None) == (b is None), p.name
+            if a is not None:
+                np.testing.assert_array_equal(a, b)
+                assert a.dtype == b.dtype
+    ascii_ply = tmp_path / "ascii.ply"
+    ascii_ply.write_bytes(files["mesh"].export(file_type="ply", encoding="ascii"))
+    assert read_ply(ascii_ply) is None  # trimesh's to read
+    np.testing.assert_allclose(load_scan(ascii_ply).points, v, atol=1e-6)
+    truncated = tmp_path / "cut.ply"
+    truncated.write_bytes((tmp_path / "mesh.ply").read_bytes()[:-7])
+    assert read_ply(truncated) is None
+    with pytest.raises(MeshregError):
+        load_scan(truncated)
+
+
 @pytest.mark.parametrize("ext", [".ply", ".xyz", ".txt", ".npy", ".npz"])
 @pytest.mark.parametrize("with_normals", [False, True])
 def test_point_round_trip(tmp_path, ext, with_normals, rng):

@@ -102,7 +102,10 @@ def load_scan(path: str | os.PathLike) -> Scan:
         elif ext in (".xyz", ".txt", ".csv", ".pts"):
             points, normals, faces = _read_text(path)
         else:
-            points, normals, faces = _read_trimesh(path, ext)
+            from meshreg.ply import read_ply
+
+            fast = read_ply(path) if ext == ".ply" else None  # the common binary layout without trimesh; else trimesh's reader
+            points, normals, faces = fast if fast is not None else _read_trimesh(path, ext)
     except MeshregError:
         raise
     except Exception as exc:  # a loader's own error: report it in one line
@@ -237,6 +240,10 @@ def save_scan(path, points, normals=None, faces=None, forbid: tuple = ()) -> Non
             np.savetxt(tmp, arr, fmt="%.6f", delimiter="," if ext == ".csv" else " ")
         elif ext == ".ply" and faces is None:
             _write_ply_points(tmp, points, normals)
+        elif ext == ".ply":
+            from meshreg.ply import write_ply
+
+            write_ply(tmp, points, faces)
         elif ext in MESH_FORMATS:
             import trimesh
 
