@@ -276,6 +276,33 @@ def test_repair_uncrosses_crossed_legs(monkeypatch):
     assert err(fixed) < 0.3 * err(crossed), (err(fixed), err(crossed), score, s_crossed)
 
 
+def test_a_move_hopeless_as_built_is_not_refined(monkeypatch):
+    """On a body that is right, swapping its legs crosses them: as built, the swapped body explains the scan more than
+    ``START_HOPELESS`` times worse, so it is dropped without a quick refinement (the crossed body's swap, which is
+    not, is refined and kept: ``test_repair_uncrosses_crossed_legs``)."""
+    from meshreg import anny_fit
+    from meshreg.api import fit_score
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+
+    from meshreg import body
+    from meshreg.anny_params import AnnyParams
+
+    opts = anny_fit.FitOptions(iters=(10, 20, 30))
+    right = AnnyParams.neutral()  # _crossed_legs's truth: one leg lifted forward, one out to the side
+    labels = body.bone_labels()
+    right.pose[labels.index("upperleg01.L")] = [-0.8, 0.0, 0.0]
+    right.pose[labels.index("upperleg01.R")] = [0.0, 0.5, 0.0]
+    scan = _vertex_scan(right.vertices(canonical=True))
+    s_right = fit_score(right.vertices(canonical=True), scan.points)
+    swapped = hybrid.limb_move(right, hybrid.SWAPS[0], opts, Deadline())
+    assert fit_score(swapped.vertices(canonical=True), scan.points) > hybrid.START_HOPELESS * s_right
+    refined, refine = [], hybrid.refined_on_scan
+    monkeypatch.setattr(hybrid, "refined_on_scan", lambda *a, **k: refined.append(1) or refine(*a, **k))
+    same, score, kept = hybrid.repair_limbs(right, s_right, scan, opts, Deadline(), ((hybrid.SWAPS[0],),), 1)
+    assert kept == [] and same is right and not refined
+
+
 def test_repair_keeps_a_move_only_for_its_minimum_gain(monkeypatch):
     """The repair keeps a move only where it explains the scan better by ``min_gain`` (relative), and
     refines fully only a move whose quick score is below ``slack`` times the body's: the leg swap on

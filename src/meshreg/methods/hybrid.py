@@ -103,6 +103,7 @@ REPAIR_PASSES = 3  # the repair's stages run again while a pass keeps a move, at
 REPAIR_SLACK, REPAIR_MIN_GAIN = 1.1, 0.005
 REPAIR_ROUNDS, REPAIR_VERTICES = 6, 3000  # the quick refinement that ranks a repair move (scan rounds, vertices the losses see)
 HOPELESS_ROUNDS, HOPELESS_RATIO = 1, 2.0  # a move scoring above this times the body's score after this many quick rounds is dropped
+START_HOPELESS = 2.5  # ... and one scoring above this times it as built, before any round (BENCHMARKS "Session 34")
 # full scans' refinement (the first and the repair's full ones): 24 rounds, point to plane both ways, the robust scale and
 # reach annealed from 10 / 15 cm (measured on 24 full scans: median 6.46 -> 5.79 mm, BENCHMARKS "Session 17"), preconditioned
 # (5.79 -> 5.14 mm, median 18.0 -> 12.1 s; with the quick ranking too, as here: "Session 18")
@@ -305,7 +306,10 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
     kept if it is still better (``min_gain``). A move scoring above ``HOPELESS_RATIO`` times the body's score after
     ``HOPELESS_ROUNDS`` quick round is dropped there (measured on the 47 full scans of ``case_set.py
     --set full|booth|sparse``: after one round the stage winners scored at most 1.52 times it, and
-    149 of 602 losers above 2; 18% of the quick rounds saved, every choice the same). A stage that
+    149 of 602 losers above 2; 18% of the quick rounds saved, every choice the same), and one scoring above
+    ``START_HOPELESS`` times it as built is not refined at all (measured on the 39 full scans of ``--set full|poses``:
+    the moves refined fully scored at most 1.73 times it as built, and 127 of the 474 above 2.5 were all dropped
+    after their first round; BENCHMARKS "Session 34"). A stage that
     already ran on the same body and kept nothing is skipped (its moves are deterministic, so it
     would keep nothing again). The stages run again while a pass keeps a move (``REPAIR_PASSES`` at most: a
     forearm reset twice measured 42.6 -> 13.5 mm where once gave 42.6; ``FLIP`` runs in the first
@@ -332,8 +336,8 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
                     continue
                 deadline.check("the limb repair")
                 moved = limb_move(params, name, quick, deadline, target.points)
-                if moved is None:  # the move does not apply to this body
-                    continue
+                if moved is None or judge(moved.vertices(canonical=True)) > START_HOPELESS * score:
+                    continue  # the move does not apply to this body, or is hopeless as built
                 moved = refined_on_scan(moved, target, quick, deadline, stop=hopeless)
                 if len(moved.info["scan_refinement"]) < quick.scan_rounds:  # dropped as hopeless
                     continue
