@@ -308,8 +308,8 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
     --set full|booth|sparse``: after one round the stage winners scored at most 1.52 times it, and
     149 of 602 losers above 2; 18% of the quick rounds saved, every choice the same), and one scoring above
     ``START_HOPELESS`` times it as built is not refined at all (measured on the 39 full scans of ``--set full|poses``:
-    the moves refined fully scored at most 1.73 times it as built, and 127 of the 474 above 2.5 were all dropped
-    after their first round; BENCHMARKS "Session 34"). A stage that
+    the moves refined fully scored at most 1.73 times it as built; of the 127 of 474 above 2.5, 125 were dropped after
+    their first round, the other 2 quick-scored 1.37 times it or more; BENCHMARKS "Session 34"). A stage that
     already ran on the same body and kept nothing is skipped (its moves are deterministic, so it
     would keep nothing again). The stages run again while a pass keeps a move (``REPAIR_PASSES`` at most: a
     forearm reset twice measured 42.6 -> 13.5 mm where once gave 42.6; ``FLIP`` runs in the first
