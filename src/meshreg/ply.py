@@ -90,17 +90,19 @@ def read_ply(path) -> tuple | None:
     return points, normals, faces
 
 
-def write_ply(path, vertices: np.ndarray, faces: np.ndarray) -> None:
-    """A triangle mesh, vertices (V, 3) as float32 and faces (F, 3), as binary little-endian PLY (the layout
-    trimesh writes)."""
-    v = np.ascontiguousarray(vertices, dtype="<f4")
-    f = np.asarray(faces)
-    rec = np.empty(len(f), np.dtype([("n", "u1"), ("i", "<i4", 3)]))
-    rec["n"], rec["i"] = 3, f
-    header = ("ply\nformat binary_little_endian 1.0\ncomment written by meshreg\n"
-              f"element vertex {len(v)}\nproperty float x\nproperty float y\nproperty float z\n"
-              f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n")
+def write_ply(path, vertices: np.ndarray, faces: np.ndarray | None = None, normals: np.ndarray | None = None) -> None:
+    """Binary little-endian PLY: vertices (V, 3), with ``normals`` (V, 3) if given, as float32, and, if given, triangle
+    ``faces`` (F, 3) (the layout trimesh writes)."""
+    props = ["x", "y", "z"] + (["nx", "ny", "nz"] if normals is not None else [])
+    v = vertices if normals is None else np.hstack([vertices, normals])
+    header = "ply\nformat binary_little_endian 1.0\n" f"element vertex {len(v)}\n" + "".join(f"property float {p}\n" for p in props)
+    if faces is not None:
+        faces = np.asarray(faces)
+        rec = np.empty(len(faces), np.dtype([("n", "u1"), ("i", "<i4", 3)]))
+        rec["n"], rec["i"] = 3, faces
+        header += f"element face {len(faces)}\nproperty list uchar int vertex_indices\n"
     with open(path, "wb") as fh:
-        fh.write(header.encode("ascii"))
-        fh.write(v.tobytes())
-        fh.write(rec.tobytes())
+        fh.write((header + "end_header\n").encode("ascii"))
+        fh.write(np.ascontiguousarray(v, dtype="<f4").tobytes())
+        if faces is not None:
+            fh.write(rec.tobytes())

@@ -238,12 +238,10 @@ def save_scan(path, points, normals=None, faces=None, forbid: tuple = ()) -> Non
         elif ext in (".xyz", ".txt", ".pts", ".csv"):
             arr = points if normals is None else np.hstack([points, normals])
             np.savetxt(tmp, arr, fmt="%.6f", delimiter="," if ext == ".csv" else " ")
-        elif ext == ".ply" and faces is None:
-            _write_ply_points(tmp, points, normals)
         elif ext == ".ply":
             from meshreg.ply import write_ply
 
-            write_ply(tmp, points, faces)
+            write_ply(tmp, points, faces, None if faces is not None else normals)
         elif ext in MESH_FORMATS:
             import trimesh
 
@@ -257,12 +255,3 @@ def save_scan(path, points, normals=None, faces=None, forbid: tuple = ()) -> Non
             raise MeshregError(f"{path}: cannot write format '{ext}'")
 
 
-def _write_ply_points(path, points, normals=None):
-    n = len(points)
-    props = ["x", "y", "z"] + (["nx", "ny", "nz"] if normals is not None else [])
-    header = "ply\nformat binary_little_endian 1.0\n" f"element vertex {n}\n"
-    header += "".join(f"property float {p}\n" for p in props) + "end_header\n"
-    arr = points if normals is None else np.hstack([points, normals])
-    with open(path, "wb") as fh:
-        fh.write(header.encode())
-        fh.write(np.ascontiguousarray(arr, dtype="<f4").tobytes())
