@@ -81,6 +81,7 @@ import time
 
 import numpy as np
 
+from meshreg import parallel
 from meshreg.align import Similarity
 
 FALLBACK_SCORE = 0.035  # metres: above this fit_score of the refined body, NICP alone also runs
@@ -331,19 +332,23 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
             if idle.get(i) == len(kept):  # it ran on this very body and kept nothing: it would again
                 continue
             best = None
-            for name in stage:
-                if k and name in (FLIP, UPPER_FLIP):  # flipping back later would undo it
-                    continue
+            names = [name for name in stage if not (k and name in (FLIP, UPPER_FLIP))]  # flipping back later would undo it
+
+            def ranked(name, params=params):
+                """(quick score, the moved body quick-refined, name), or None: the move does not apply to this body, or
+                is hopeless as built or after its first quick round."""
                 deadline.check("the limb repair")
                 moved = limb_move(params, name, quick, deadline, target.points)
                 if moved is None or judge(moved.vertices(canonical=True)) > START_HOPELESS * score:
-                    continue  # the move does not apply to this body, or is hopeless as built
+                    return None
                 moved = refined_on_scan(moved, target, quick, deadline, stop=hopeless)
                 if len(moved.info["scan_refinement"]) < quick.scan_rounds:  # dropped as hopeless
-                    continue
-                s = judge(moved.vertices(canonical=True))
-                if best is None or s < best[0]:
-                    best = (s, moved, name)
+                    return None
+                return judge(moved.vertices(canonical=True)), moved, name
+
+            for tried in parallel.map_tasks(ranked, names):  # the moves are independent: both cores (meshreg.parallel)
+                if tried is not None and (best is None or tried[0] < best[0]):
+                    best = tried
             if best is not None and best[0] < (slack if k == 0 else 1.0) * score:  # (nearly) better refined quickly: refine it fully
                 full = refined_on_scan(best[1], target, opts, deadline)
                 s = judge(full.vertices(canonical=True))
@@ -410,13 +415,15 @@ def moves_refined_fully(params, score: float, target, opts, deadline, judge):
     limbs pointed at the unexplained points (``REACHES``: unseen wide 8203, session 31's repaired body with its flip
     refined fully and a knee reset scoring 32.5 mm, 172 mm V2V, its left arm fitted far from its points; the left arm pointed at them 14.4 mm,
     2.4 mm V2V; BENCHMARKS "Session 32"). Returns (params, score, moves kept; empty when none)."""
-    best = None
-    for name in (FLIP,) + SWAPS:
+    def refined(name):
         deadline.check("the fully refined moves")
         full = refined_on_scan(limb_move(params, name, opts, deadline), target, opts, deadline)
-        s = judge(full.vertices(canonical=True))
-        if best is None or s < best[0]:
-            best = (s, full, name)
+        return judge(full.vertices(canonical=True)), full, name
+
+    best = None
+    for tried in parallel.map_tasks(refined, (FLIP,) + SWAPS):  # independent: both cores (meshreg.parallel)
+        if best is None or tried[0] < best[0]:
+            best = tried
     if best[0] >= (1.0 - REPAIR_MIN_GAIN) * score:
         return params, score, []
     params, score, more = repair_limbs(best[1], best[0], target, opts, deadline, (RESETS, REACHES), 1, judge)

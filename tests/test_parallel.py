@@ -1,0 +1,91 @@
+"""meshreg.parallel: independent tasks shared with a forked helper, each at one torch thread."""
+import os
+
+import pytest
+import torch
+
+from meshreg import parallel
+from meshreg.errors import MeshregError
+
+needs_helper = pytest.mark.skipif(not parallel.helpers_possible(), reason="no helper here (one core, one torch thread or not Linux)")
+
+
+def _square_with_threads(x):
+    return x * x, torch.get_num_threads(), os.getpid()
+
+
+def test_results_in_order_each_at_one_thread_and_threads_restored():
+    before = torch.get_num_threads()
+    out = parallel.map_tasks(_square_with_threads, range(7))
+    assert [o[0] for o in out] == [x * x for x in range(7)]
+    assert {o[1] for o in out} == {1}
+    assert torch.get_num_threads() == before
+
+
+@needs_helper
+def test_the_helper_takes_a_share():
+    import time
+
+    def slow(x):
+        time.sleep(0.05)
+        return os.getpid()
+
+    pids = parallel.map_tasks(slow, range(6))
+    assert os.getpid() in pids and len(set(pids)) == 2
+
+
+def test_one_worker_when_asked(monkeypatch):
+    monkeypatch.setenv("MESHREG_WORKERS", "1")
+    assert not parallel.helpers_possible()
+    assert {pid for *_, pid in parallel.map_tasks(_square_with_threads, range(4))} == {os.getpid()}
+
+
+@needs_helper
+def test_a_task_that_raises_in_the_helper_raises_here():
+    import time
+
+    parent = os.getpid()
+
+    def task(x):
+        time.sleep(0.05)
+        if os.getpid() != parent:
+            raise MeshregError(f"bad item {x}")
+        return x
+
+    with pytest.raises(MeshregError, match="bad item"):
+        parallel.map_tasks(task, range(6))
+
+
+def test_a_task_that_raises_here_raises():
+    def task(x):
+        if x == 0:
+            raise MeshregError("first item")
+        return x
+
+    with pytest.raises(MeshregError, match="first item"):
+        parallel.map_tasks(task, range(4))
+
+
+@needs_helper
+def test_what_a_dead_helper_left_is_done_here():
+    import time
+
+    parent = os.getpid()
+
+    def task(x):
+        time.sleep(0.02)
+        if os.getpid() != parent:
+            os._exit(3)  # the helper dies without a word
+        return x + 1
+
+    assert parallel.map_tasks(task, range(5)) == [1, 2, 3, 4, 5]
+
+
+def test_an_unpicklable_result_is_an_error_not_a_hang():
+    import threading
+
+    if not parallel.helpers_possible():
+        pytest.skip("no helper here")
+    # a lock cannot be pickled: wherever the helper took a task, its result cannot travel back
+    with pytest.raises((RuntimeError, TypeError)):
+        parallel.map_tasks(lambda x: (threading.Lock(), __import__("time").sleep(0.05)), range(6))
