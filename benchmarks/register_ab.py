@@ -68,6 +68,8 @@ def main():
     gt = None
     if args.scan:
         scan = Path(args.scan)
+        if (scan.parent / "gt.npy").exists() and scan.stem == "scan":  # a `meshreg synth` folder: its truth, in the scan's frame
+            gt = scan.parent / "gt.npy"
     else:
         from meshreg import synth
 

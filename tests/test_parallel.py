@@ -81,11 +81,14 @@ def test_what_a_dead_helper_left_is_done_here():
     assert parallel.map_tasks(task, range(5)) == [1, 2, 3, 4, 5]
 
 
-def test_an_unpicklable_result_is_an_error_not_a_hang():
+def test_a_result_that_cannot_travel_is_computed_here():
     import threading
+    import time
 
-    if not parallel.helpers_possible():
-        pytest.skip("no helper here")
-    # a lock cannot be pickled: wherever the helper took a task, its result cannot travel back
-    with pytest.raises((RuntimeError, TypeError)):
-        parallel.map_tasks(lambda x: (threading.Lock(), __import__("time").sleep(0.05)), range(6))
+    def task(x):
+        time.sleep(0.05)
+        return threading.Lock(), os.getpid()  # a lock cannot be pickled
+
+    out = parallel.map_tasks(task, range(6))
+    assert {pid for _, pid in out} == {os.getpid()}
+

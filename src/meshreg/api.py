@@ -141,10 +141,14 @@ def _resolve_up(scan, frame, target, tmpl, units, seed, deadline, timings, progr
               "--up skips this) ...", file=sys.stderr, flush=True)
     t = time.perf_counter()
     model = load_model(template=tmpl.name)
-    scores = {}
-    for up in ["z"] + cands:
+    from meshreg import parallel
+
+    def score(up):
         deadline.check("testing the up axis")
-        scores[up] = round(1000 * hybrid.start_score(model, target.points @ prepare.up_rotation(up).T, tmpl), 1)
+        return round(1000 * hybrid.start_score(model, target.points @ prepare.up_rotation(up).T, tmpl), 1)
+
+    axes = ["z"] + cands
+    scores = dict(zip(axes, parallel.map_tasks(score, axes)))  # independent: both cores (meshreg.parallel)
     best = min(scores, key=scores.get)
     if scores[best] > UP_SWITCH * scores["z"]:  # not clearly better: a wide pose seen once explains badly either way
         best = "z"

@@ -12,7 +12,8 @@ and also where it runs them all here (one core, a caller that asked torch for on
 without ``fork``), so a result never depends on how the tasks were shared out. The helper is forked
 (it inherits the scan, the model and the caches; nothing is pickled but each task's result) and
 takes the next task from a shared counter, so a slow task does not hold up the rest. A task that
-raises in the helper raises here; a helper that dies is made up for here.
+raises in the helper raises here; a task whose result cannot be pickled, or that a helper which died
+left undone, is done again here.
 """
 from __future__ import annotations
 
@@ -27,7 +28,9 @@ _IN_HELPER = False  # True in a forked helper: it runs its tasks itself (no help
 def helpers_possible() -> bool:
     """Whether :func:`map_tasks` may fork a helper now: Linux (fork is safe there with torch's
     CPU threads idle), two cores or more, torch allowed more than one thread (a Ray worker or
-    ``OMP_NUM_THREADS=1`` asked for one), not already in a helper, and ``MESHREG_WORKERS`` not 1."""
+    ``OMP_NUM_THREADS=1`` asked for one), not already in a helper, and ``MESHREG_WORKERS`` not 1.
+    (Not gated on the load: ``/proc/loadavg`` counts this process's own spinning OpenMP threads; beside
+    another busy command the helper costs no more than the second torch thread it replaces.)"""
     import torch
 
     from meshreg import cpu
@@ -80,10 +83,13 @@ def _shared(fn, items) -> list:
             while (i := take()) < len(items):
                 try:
                     out = ("ok", fn(items[i]))
-                    pickle.dumps(out)  # fails here, not in send(), if the result cannot travel
                 except BaseException as exc:  # noqa: BLE001 - raised again in the parent
                     out = ("error", _portable(exc))
-                send.send((i, out))
+                try:
+                    data = pickle.dumps((i, out))
+                except Exception:  # noqa: BLE001 - a result that cannot travel: the parent computes it
+                    data = pickle.dumps((i, ("redo", None)))
+                send.send_bytes(data)
                 if out[0] == "error":
                     break
         finally:
@@ -99,12 +105,13 @@ def _shared(fn, items) -> list:
             results[i], done[i] = fn(items[i]), True
         while True:
             try:
-                i, (kind, value) = receive.recv()
+                i, (kind, value) = pickle.loads(receive.recv_bytes())
             except EOFError:  # the helper has finished (or died)
                 break
             if kind == "error":
                 raise value
-            results[i], done[i] = value, True
+            if kind == "ok":
+                results[i], done[i] = value, True
     finally:
         receive.close()
         if proc.is_alive():
