@@ -1,6 +1,7 @@
 """meshreg.parallel: independent tasks shared with a forked helper, each at one torch thread."""
 import os
 
+import numpy as np
 import pytest
 import torch
 
@@ -28,10 +29,12 @@ def test_the_helper_takes_a_share():
 
     def slow(x):
         time.sleep(0.05)
-        return os.getpid()
+        return os.getpid(), np.full(200_000, x)  # 1.6 MB: larger than a pipe's buffer
 
-    pids = parallel.map_tasks(slow, range(6))
+    out = parallel.map_tasks(slow, range(6))
+    pids = [pid for pid, _ in out]
     assert os.getpid() in pids and len(set(pids)) == 2
+    assert all((a == x).all() for x, (_, a) in enumerate(out))
 
 
 def test_one_worker_when_asked(monkeypatch):

@@ -80,18 +80,19 @@ def _shared(fn, items) -> list:
         _IN_HELPER = True
         receive.close()
         try:
+            done_here = []  # sent at the end: a result larger than the pipe's buffer must not stall the next task
             while (i := take()) < len(items):
                 try:
-                    out = ("ok", fn(items[i]))
+                    done_here.append((i, ("ok", fn(items[i]))))
                 except BaseException as exc:  # noqa: BLE001 - raised again in the parent
-                    out = ("error", _portable(exc))
+                    done_here.append((i, ("error", _portable(exc))))
+                    break
+            for i, out in done_here:
                 try:
                     data = pickle.dumps((i, out))
                 except Exception:  # noqa: BLE001 - a result that cannot travel: the parent computes it
                     data = pickle.dumps((i, ("redo", None)))
                 send.send_bytes(data)
-                if out[0] == "error":
-                    break
         finally:
             send.close()
             os._exit(0)  # no atexit handlers, no flushing of the parent's buffers twice
