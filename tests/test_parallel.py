@@ -84,6 +84,7 @@ def test_what_a_dead_helper_left_is_done_here():
     assert parallel.map_tasks(task, range(5)) == [1, 2, 3, 4, 5]
 
 
+@needs_helper
 def test_a_result_that_cannot_travel_is_computed_here():
     import threading
     import time
