@@ -96,3 +96,43 @@ def test_a_result_that_cannot_travel_is_computed_here():
     out = parallel.map_tasks(task, range(6))
     assert {pid for _, pid in out} == {os.getpid()}
 
+
+
+def _pid_and(x):
+    return os.getpid(), x
+
+
+def test_beside_computes_in_a_fork_where_it_may():
+    got = parallel.beside(_pid_and, np.arange(300_000))  # 2.4 MB back: larger than a pipe's buffer
+    pid, a = got.result()
+    assert (a == np.arange(300_000)).all()
+    assert (pid != os.getpid()) == parallel.fork_possible()
+
+
+def test_beside_raises_here_what_it_raised_there():
+    def bad():
+        raise MeshregError("scan.ply: the file holds no geometry")
+
+    with pytest.raises(MeshregError, match="holds no geometry"):
+        parallel.beside(bad).result()
+
+
+def test_beside_without_a_fork_and_with_what_cannot_travel(monkeypatch):
+    import threading
+
+    out = parallel.beside(lambda: (threading.Lock(), os.getpid())).result()  # a lock cannot be pickled
+    assert out[1] == os.getpid()
+    monkeypatch.setenv("MESHREG_WORKERS", "1")
+    assert not parallel.fork_possible()
+    assert parallel.beside(_pid_and, 3).result() == (os.getpid(), 3)
+
+
+def test_beside_when_the_fork_dies():
+    parent = os.getpid()
+
+    def task():
+        if os.getpid() != parent:
+            os._exit(3)
+        return "here"
+
+    assert parallel.beside(task).result() == "here"

@@ -106,7 +106,8 @@ def synth_case(tmp_path_factory, anny):
 
 
 # the CLI as `python -m meshreg.cli`, then which of the modules a registration should not need it imported
-_WATCHED = ("import runpy, sys\ntry:\n    runpy.run_module('meshreg.cli', run_name='__main__')\nexcept SystemExit as e:\n    code = e.code\n"
+# (cli.main, not cli.entry: entry leaves the process at once, before the check could run)
+_WATCHED = ("import sys\nfrom meshreg.cli import main\ncode = main(sys.argv[1:])\n"
             "print('imported:', [m for m in ('anny', 'roma', 'torch._dynamo') if m in sys.modules], file=sys.stderr)\nsys.exit(code)")
 
 
@@ -125,6 +126,9 @@ def test_cli_register_end_to_end(synth_case, tmp_path):
                        capture_output=True, text=True, env=env)  # NICP alone and its shape prior too
     assert r.returncode == 0 and "imported: []" in r.stderr, r.stderr
     assert scan.read_bytes() == before
+    # a fresh process reads and prepares the scan in a fork while torch loads; here torch is loaded: the same fit
+    here = register(str(scan), method="nicp").vertices.astype(np.float32)
+    assert np.array_equal(np.asarray(trimesh.load(tmp_path / "nicp.ply", process=False).vertices, np.float32), here)
     fit = trimesh.load(out, process=False)
     assert len(fit.vertices) == 13718
     gt = np.load(synth_case / "gt.npy")
@@ -355,3 +359,20 @@ def test_coarse_template_is_read_back_from_the_cache_as_built(tmp_path, monkeypa
     assert len(list(tmp_path.glob("coarse-*.npz"))) == 2  # another size, another file
     files[0].write_bytes(files[0].read_bytes()[:100])
     np.testing.assert_array_equal(Template(v, f).coarse(200).embed_bary, built.embed_bary)
+
+
+def test_anny_size_is_the_templates():
+    """``ANNY_SIZE`` judges a scan's units before torch is imported (:func:`meshreg.api._scan_and_target`)."""
+    from meshreg.template import ANNY_SIZE, load_template
+
+    assert load_template("anny").size == ANNY_SIZE
+
+
+def test_the_command_exits_with_its_code_and_all_it_printed(tmp_path):
+    """``meshreg`` (``cli.entry``) leaves without the interpreter's teardown: its output is flushed
+    first, into a pipe as into a file, and its exit code is main's."""
+    r = subprocess.run([sys.executable, "-m", "meshreg.cli", "synth", str(tmp_path / "s"), "--seed", "2", "--points", "2000"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0 and json.loads(r.stdout.strip().splitlines()[-1])["scan"].endswith("scan.ply"), r.stdout
+    r = _run("register", str(tmp_path / "nope.ply"), "-o", str(tmp_path / "o.ply"))
+    assert r.returncode == 2 and r.stderr.strip() == f"meshreg: error: {tmp_path / 'nope.ply'}: no such file"

@@ -51,26 +51,41 @@ def _register(scan, template, method, landmarks, units, up, options, progress, s
         raise MeshregError(f"unknown method '{method}'; choose one of {', '.join(METHODS)}")
     timings = {}
     t0 = time.perf_counter()
-    if not isinstance(scan, Scan):
-        scan = load_scan(scan)
-    timings["load_scan"] = time.perf_counter() - t0
-    deadline.check("loading the scan")
+    is_anny = (isinstance(template, Template) and template.name == "anny") or str(template) == "anny"
+    ahead = None
+    if str(template) == "anny" and "torch" not in sys.modules:  # read and prepare the scan while torch loads (~1.4 s)
+        from meshreg import parallel
+        from meshreg.template import ANNY_SIZE
+
+        ahead = parallel.beside(_scan_and_target, scan, units, up, ANNY_SIZE, seed)
+    else:
+        scan, timings["load_scan"] = _timed(lambda: scan if isinstance(scan, Scan) else load_scan(scan))
+        deadline.check("loading the scan")
 
     t = time.perf_counter()
-    is_anny = (isinstance(template, Template) and template.name == "anny") or str(template) == "anny"
+    target = None
     if isinstance(template, Template) or is_anny:
         tmpl = template if isinstance(template, Template) else load_template("anny")
-        # a Template object is canonical; a generic one shares the scan's units unless told
-        frame = prepare.make_frame(scan, units if is_anny or units != "auto" else "m", up, expected_size_m=tmpl.size)
+        if ahead is not None:
+            waited = time.perf_counter()
+            scan, frame, target, took = ahead.result()
+            timings["load_scan"] = took["load_scan"]
+            t += time.perf_counter() - waited  # the template's time without the wait for the scan
+            if tmpl.size != ANNY_SIZE:  # judged for another size: again, for this one
+                target = None
+        if target is None:  # a Template object is canonical; a generic one shares the scan's units unless told
+            frame = prepare.make_frame(scan, units if is_anny or units != "auto" else "m", up, expected_size_m=tmpl.size)
     else:  # a mesh file in the scan's units and frame
         frame = prepare.frame_for("m" if units == "auto" else units, up)
         tmpl = load_template(template, frame)
     timings["template"] = time.perf_counter() - t
     deadline.check("template set-up")
 
-    t = time.perf_counter()
-    target = prepare.prepare_target(scan, frame, remove_floor=is_anny, rng=np.random.default_rng(seed))
-    timings["prepare"] = time.perf_counter() - t
+    if target is None:
+        target, timings["prepare"] = _timed(lambda: prepare.prepare_target(scan, frame, remove_floor=is_anny,
+                                                                           rng=np.random.default_rng(seed)))
+    else:
+        timings["prepare"] = took["prepare"]
     deadline.check("scan preparation")
     up_check = None
     if up == "auto" and tmpl.name == "anny":
@@ -119,6 +134,23 @@ def _register(scan, template, method, landmarks, units, up, options, progress, s
     fit = run(tmpl, target, model, opts, lm, seed, progress, deadline, timings)
     return done(_finish(scan, frame, fit["template"], target, *fit["result"], method, fit["history"], timings,
                    {**opts.as_dict(), "lvd": model.cfg.as_dict()}, fit["align"], t0, fit["landmarks"]))
+
+
+def _timed(fn):
+    """(fn(), seconds it took)."""
+    t = time.perf_counter()
+    return fn(), time.perf_counter() - t
+
+
+def _scan_and_target(scan, units, up, size, seed):
+    """What :func:`_register` does before the template on Anny's body (torch-free: it runs beside
+    torch's import, :func:`meshreg.parallel.beside`): (Scan, Frame, Target, {"load_scan": s, "prepare": s}),
+    the frame's units judged for a template ``size`` m tall."""
+    scan, t_load = _timed(lambda: scan if isinstance(scan, Scan) else load_scan(scan))
+    t = time.perf_counter()
+    frame = prepare.make_frame(scan, units, up, expected_size_m=size)
+    target = prepare.prepare_target(scan, frame, remove_floor=True, rng=np.random.default_rng(seed))
+    return scan, frame, target, {"load_scan": t_load, "prepare": time.perf_counter() - t}
 
 
 UP_SWITCH = 0.6  # up="auto" leaves z only for an axis whose start score is below this fraction of z's

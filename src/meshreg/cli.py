@@ -669,5 +669,36 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def entry() -> None:
+    """The ``meshreg`` command: :func:`main`, then an exit that skips the interpreter's teardown.
+
+    Tearing down the ~1,500 modules a registration loads (torch's among them) took 0.5-0.7 s of every
+    command's wall time after its last output was written (measured on the demo's ``register``: 0.71 s,
+    0.04 s with this exit). Every file meshreg writes is closed (and renamed into place) before
+    :func:`main` returns; the standard streams are flushed and the ``atexit`` handlers (Ray's shutdown,
+    among others) run here. Where another non-daemon thread is still alive, Python's own exit waits
+    for it as usual.
+    """
+    import atexit
+    import threading
+
+    rc = main()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except Exception:  # a closed or broken pipe: nothing more can be said on it
+            pass
+    waiting = [t for t in threading.enumerate() if t is not threading.main_thread() and not t.daemon]
+    if waiting or not hasattr(atexit, "_run_exitfuncs"):
+        raise SystemExit(rc)
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except Exception:
+            pass
+    os._exit(rc)
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    entry()

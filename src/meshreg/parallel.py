@@ -124,6 +124,79 @@ def _shared(fn, items) -> list:
     return results
 
 
+def fork_possible() -> bool:
+    """Whether :func:`beside` may fork now: :func:`helpers_possible`'s rules without asking torch
+    (which it must not import)."""
+    from meshreg import cpu
+
+    if _IN_HELPER or not sys.platform.startswith("linux") or os.environ.get("MESHREG_WORKERS", "") == "1":
+        return False
+    return cpu.cores() >= 2
+
+
+class Beside:
+    """``fn(*args)`` computed in a forked process while this one goes on (:func:`beside`); :meth:`result`
+    waits for it. Where no process was forked, or it died, or its result would not pickle, the call is
+    made here, in :meth:`result`; an exception it raised there is raised here."""
+
+    def __init__(self, fn, args, fork: bool):
+        self.fn, self.args, self._proc, self._receive = fn, args, None, None
+        if not fork:
+            return
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("fork")
+        self._receive, send = ctx.Pipe(duplex=False)
+
+        def helper():
+            global _IN_HELPER
+            _IN_HELPER = True
+            self._receive.close()
+            try:
+                try:
+                    out = ("ok", fn(*args))
+                except BaseException as exc:  # noqa: BLE001 - raised again in the parent
+                    out = ("error", _portable(exc))
+                try:
+                    data = pickle.dumps(out)
+                except Exception:  # noqa: BLE001 - a result that cannot travel: the parent computes it
+                    data = pickle.dumps(("redo", None))
+                send.send_bytes(data)
+            finally:
+                send.close()
+                os._exit(0)
+
+        self._proc = ctx.Process(target=helper, daemon=True)
+        self._proc.start()
+        send.close()
+
+    def result(self):
+        if self._proc is not None:
+            try:
+                kind, value = pickle.loads(self._receive.recv_bytes())
+            except EOFError:  # the process died before it answered
+                kind, value = "redo", None
+            finally:
+                self._receive.close()
+                if self._proc.is_alive():
+                    self._proc.terminate()
+                self._proc.join()
+                self._proc = None
+            if kind == "error":
+                raise value
+            if kind == "ok":
+                return value
+        return self.fn(*self.args)
+
+
+def beside(fn, *args) -> Beside:
+    """Start ``fn(*args)`` in a forked process where :func:`fork_possible`, to overlap work that
+    holds this process's interpreter (an import, a fit) with ``fn``; ``.result()`` collects it.
+    ``fn`` must leave torch alone if this process has not imported it: it would then start torch's
+    threads in the fork only. Its result must pickle (else it is computed again here)."""
+    return Beside(fn, args, fork_possible())
+
+
 def _portable(exc: BaseException) -> BaseException:
     """``exc`` if it pickles, else a RuntimeError with its type and message."""
     try:

@@ -150,6 +150,9 @@ def embed_points(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray):
     return fid.astype(np.int64), bary
 
 
+ANNY_SIZE = 1.6251997387581523  # m: load_template("anny").size, known before torch is imported (checked by a test)
+
+
 def load_template(spec: str | os.PathLike = "anny", frame=None) -> Template:
     """``"anny"`` (default), ``"anny-hand"`` (Anny's right hand, 1,602 vertices) or a mesh file path.
 
