@@ -722,6 +722,67 @@ def test_arm_reset_on_a_single_view():
     assert err(fixed) < 0.2 * err(bent), (err(fixed), err(bent))
 
 
+def test_single_view_tie_keeps_the_reset_farthest_toward_rest(monkeypatch):
+    """``repair_limbs``'s ``tie`` (single views): among the resets quick-scored within ``1 + tie`` of the best of the body
+    and the moves, the one
+    taking the body farthest toward rest is refined fully and kept if it stays within ``1 + tie``; one beyond it is
+    not; another move (a reach) is kept only if better; with no tie, the strictly better quick score rules as before.
+    (The moves and scores are stand-ins: this is the choice alone; ``test_arm_reset_on_a_single_view`` the moves.)"""
+    import dataclasses
+    import types
+
+    from meshreg import anny_fit, body
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+
+    labels = body.bone_labels()
+    pose = np.zeros((len(labels), 3))
+    pose[labels.index("upperarm01.L"), 1] = 1.0  # the left arm far from rest (where the view cannot see it)
+    pose[labels.index("lowerarm01.L"), 0] = 0.2
+    pose[labels.index("lowerarm01.R"), 0] = 0.3
+
+    @dataclasses.dataclass
+    class Body:  # a score in place of the vertices
+        pose: np.ndarray
+        score: float
+        name: str = "body"
+        info: dict = dataclasses.field(default_factory=dict)
+
+        def vertices(self, canonical=True):
+            return np.array([[self.score]])
+
+    quick = {"forearm.L at rest": 10.2, "forearm.R at rest": 9.9, "arm.L at rest": 10.3, "arm.R at rest": 12.0,
+             hybrid.REACHES[0]: 9.0}
+    full = dict(quick)
+
+    def move(params, name, opts, deadline, points=None):
+        out = Body(params.pose.copy(), quick[name], name)
+        if name in hybrid.RESET_TOP:
+            out.pose[hybrid.descendants(hybrid.RESET_TOP[name])] = 0.0
+        return out
+
+    def refined(moved, target, opts, deadline, stop=None):
+        s = quick[moved.name] if opts.scan_rounds == hybrid.REPAIR_ROUNDS else full[moved.name]
+        return Body(moved.pose, s, moved.name, {"scan_refinement": [{}] * opts.scan_rounds})
+
+    monkeypatch.setattr(hybrid, "limb_move", move)
+    monkeypatch.setattr(hybrid, "refined_on_scan", refined)
+    judge = lambda v: float(v[0, 0])
+    start, opts, scan = Body(pose, 10.0), anny_fit.FitOptions(), types.SimpleNamespace(points=None)
+    assert hybrid.rest_gain(start, "arm.L at rest") == pytest.approx(1.04) and hybrid.rest_gain(start, hybrid.REACHES[0]) == 0.0
+    repair = lambda stage, tie: hybrid.repair_limbs(start, 10.0, scan, opts, Deadline(), (stage,), 1, judge, tie=tie)[1:]
+    resets = hybrid.SINGLE_VIEW_RESETS
+    assert repair(resets, 0.0) == (9.9, ["forearm.R at rest"])  # the strictly better quick score, as before
+    full["arm.L at rest"] = 10.4
+    assert repair(resets, 0.05) == (10.4, ["arm.L at rest"])  # within the tie, the farthest toward rest
+    full["arm.L at rest"] = 10.6
+    assert repair(resets, 0.05) == (10.0, [])  # refined fully, no longer within it
+    quick["forearm.R at rest"] = full["forearm.R at rest"] = 9.0
+    assert repair(resets, 0.05) == (9.0, ["forearm.R at rest"])  # the band is around the best: alone in it
+    quick[hybrid.REACHES[0]] = full[hybrid.REACHES[0]] = 10.3
+    assert repair((hybrid.REACHES[0],), 0.05) == (10.0, [])  # a move other than a reset: only if better
+
+
 def test_single_view_refinement_keeps_the_truth():
     """Refined on a single view seen from behind, starting at the truth, the body stays there: only
     the vertices its camera could see are matched to the scan (matching the occluded ones pulled them

@@ -54,6 +54,9 @@
    out of the camera's sight where the scan shows it elsewhere; measured on 24 orthographic and 24 depth-camera
    views: 11 better, by 1.3-48.6 mm, none worse; 5-7 s more a view), then a limb pointed at the seen points the body
    leaves unexplained (``REACHES``; measured on the same 48 views: one kept, depth 6531 34.2 -> 12.6 mm, the rest the same).
+   Where the head's or a limb's reset explains the view about as well as the body (``SINGLE_VIEW_TIE``), the one taking
+   the body farthest toward rest is kept: the view does not see where an unseen arm is, and an arm fitted onto the
+   head's points or raised out of sight was the worst views' error (dev 6231: its left hand 481 mm off; 72.4 -> 31.5 mm).
 5. NICP, started from that posed body with its stiffest levels skipped, brings it onto the surface.
 6. If even the best body explains the scan badly (``FALLBACK_SCORE``), or the fitted pose is
    close to rest (``MILD_POSE_DEG``: there NICP alone from the rest template needs no twist of
@@ -102,6 +105,12 @@ REPAIR_PASSES = 3  # the repair's stages run again while a pass keeps a move, at
 # the scan at least REPAIR_MIN_GAIN (relatively) better (any move refined 24 more rounds gains a little: without it, passes
 # of 0.0-0.4% gains; BENCHMARKS "Session 19")
 REPAIR_SLACK, REPAIR_MIN_GAIN = 1.1, 0.005
+# single views: of the resets (the head, a forearm or a whole arm at rest) quick-ranked within this share of the best score (the
+# body's or a move's), the one taking the body farthest toward rest (:func:`rest_gain`) is refined fully and kept if it then explains
+# the view within this share of the body's score: the view cannot say where an unseen limb is, and rest is the likelier guess
+# (measured on 24 orthographic and 24 depth-camera views: mean 20.11 -> 16.75 and 28.96 -> 23.43 mm, 31 better and 4 worse by
+# > 0.3 mm; on 11 held-out views 8 better, 3 worse, a squat's forward arms 52.4 -> 80.2 mm; BENCHMARKS "Session 36")
+SINGLE_VIEW_TIE = 0.05
 REPAIR_ROUNDS, REPAIR_VERTICES = 6, 3000  # the quick refinement that ranks a repair move (scan rounds, vertices the losses see)
 HOPELESS_ROUNDS, HOPELESS_RATIO = 1, 2.0  # a move scoring above this times the body's score after this many quick rounds is dropped
 START_HOPELESS = 2.5  # ... and one scoring above this times it as built, before any round (BENCHMARKS "Session 34")
@@ -299,8 +308,16 @@ def refined_on_scan(params, target, opts, deadline, stop=None):
                                    border=target.border, outward=target.outward)
 
 
+def rest_gain(params, name: str) -> float:
+    """How far a reset move (``RESET_TOP``) takes ``params`` toward rest: the sum of the squared rotations (rad^2)
+    of the bones it puts at rest; 0 for any other move."""
+    if name not in RESET_TOP:
+        return 0.0
+    return float(np.square(params.pose[descendants(RESET_TOP[name])]).sum())
+
+
 def repair_limbs(params, score: float, target, opts, deadline, stages=None, passes: int = REPAIR_PASSES, judge=None,
-                 slack: float = 1.0, min_gain: float = 0.0):
+                 slack: float = 1.0, min_gain: float = 0.0, tie: float = 0.0):
     """Repair of a refined body that explains the scan poorly: in each stage every move
     (:func:`limb_move`) is refined on the scan quickly (``REPAIR_ROUNDS`` rounds on ``REPAIR_VERTICES``
     vertices) and the best-explaining one, if better than the body (``slack``), is refined fully and
@@ -319,7 +336,11 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
     this many; ``judge``: vertices (V, 3) -> score, default ``fit_score`` on the target; ``slack``: in the
     first pass the best move is refined fully when its quick score is below ``slack`` times the body's
     (in later passes when below it); ``min_gain``: it is kept when its full score is below
-    ``1 - min_gain`` times the body's. Returns (params, its score, names of the moves kept)."""
+    ``1 - min_gain`` times the body's; ``tie`` (single views: ``SINGLE_VIEW_TIE``): where reset moves (``RESET_TOP``)
+    quick-score below ``1 + tie`` times the best of the body's score and the moves', the one taking the body farthest
+    toward rest (:func:`rest_gain`) is
+    refined fully instead and kept if it scores below ``1 + tie`` times the body's (a limb the scan cannot see is
+    likelier at rest than where the fit left it). Returns (params, its score, names of the moves kept)."""
     from meshreg.api import fit_score
 
     judge = judge or (lambda v: fit_score(v, target.points))
@@ -346,13 +367,21 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
                     return None
                 return judge(moved.vertices(canonical=True)), moved, name
 
-            for tried in parallel.map_tasks(ranked, names):  # the moves are independent: both cores (meshreg.parallel)
-                if tried is not None and (best is None or tried[0] < best[0]):
+            tries = [t for t in parallel.map_tasks(ranked, names) if t is not None]  # independent: both cores (meshreg.parallel)
+            for tried in tries:
+                if best is None or tried[0] < best[0]:
                     best = tried
-            if best is not None and best[0] < (slack if k == 0 else 1.0) * score:  # (nearly) better refined quickly: refine it fully
+            refine_below, keep_below = (slack if k == 0 else 1.0) * score, (1.0 - min_gain) * score
+            if tie > 0:  # resets explaining the scan about as well as the best: the one taking the body farthest toward rest
+                band = (1.0 + tie) * min(score, best[0] if best is not None else score)
+                near = [t for t in tries if t[0] < band and rest_gain(params, t[2]) > 0]
+                if near:
+                    best = max(near, key=lambda t: rest_gain(params, t[2]))
+                    refine_below = keep_below = (1.0 + tie) * score
+            if best is not None and best[0] < refine_below:  # (nearly) better refined quickly: refine it fully
                 full = refined_on_scan(best[1], target, opts, deadline)
                 s = judge(full.vertices(canonical=True))
-                if s < (1.0 - min_gain) * score:
+                if s < keep_below:
                     params, score = full, s
                     kept.append(best[2])
                     continue
@@ -565,7 +594,8 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
             params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, judge=judge, slack=REPAIR_SLACK,
                                                        min_gain=REPAIR_MIN_GAIN)
         elif partial:
-            params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, ((HEAD_RESET,), SINGLE_VIEW_RESETS, REACHES), 1, judge)
+            params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, ((HEAD_RESET,), SINGLE_VIEW_RESETS, REACHES), 1, judge,
+                                                       tie=SINGLE_VIEW_TIE)
         else:
             params, body_score, repairs = check_swaps(params, body_score, target, fo, deadline, judge, head)
         timings["limb_repair" if limbs else "head_repair" if head else "swap_check"] = time.perf_counter() - t
