@@ -54,7 +54,7 @@
    out of the camera's sight where the scan shows it elsewhere; measured on 24 orthographic and 24 depth-camera
    views: 11 better, by 1.3-48.6 mm, none worse; 5-7 s more a view), then a limb pointed at the seen points the body
    leaves unexplained (``REACHES``; measured on the same 48 views: one kept, depth 6531 34.2 -> 12.6 mm, the rest the same).
-   Where the head's or a limb's reset explains the view about as well as the body (``SINGLE_VIEW_TIE``), the one taking
+   Where the head's or a limb's reset explains the view about as well as the best (``SINGLE_VIEW_TIE``), the one taking
    the body farthest toward rest is kept: the view does not see where an unseen arm is, and an arm fitted onto the
    head's points or raised out of sight was the worst views' error (dev 6231: its left hand 481 mm off; 72.4 -> 31.5 mm).
 5. NICP, started from that posed body with its stiffest levels skipped, brings it onto the surface.
