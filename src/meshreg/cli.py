@@ -682,21 +682,20 @@ def entry() -> None:
     import atexit
     import threading
 
+    def flush():
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except Exception:  # a closed or broken pipe: nothing more can be said on it
+                pass
+
     rc = main()
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except Exception:  # a closed or broken pipe: nothing more can be said on it
-            pass
+    flush()
     waiting = [t for t in threading.enumerate() if t is not threading.main_thread() and not t.daemon]
     if waiting or not hasattr(atexit, "_run_exitfuncs"):
         raise SystemExit(rc)
     atexit._run_exitfuncs()
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except Exception:
-            pass
+    flush()  # what the handlers printed
     os._exit(rc)
 
 

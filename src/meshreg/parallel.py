@@ -33,11 +33,7 @@ def helpers_possible() -> bool:
     another busy command the helper costs no more than the second torch thread it replaces.)"""
     import torch
 
-    from meshreg import cpu
-
-    if _IN_HELPER or not sys.platform.startswith("linux") or os.environ.get("MESHREG_WORKERS", "") == "1":
-        return False
-    return cpu.cores() >= 2 and torch.get_num_threads() >= 2
+    return fork_possible() and torch.get_num_threads() >= 2
 
 
 @contextlib.contextmanager
@@ -88,11 +84,7 @@ def _shared(fn, items) -> list:
                     done_here.append((i, ("error", _portable(exc))))
                     break
             for i, out in done_here:
-                try:
-                    data = pickle.dumps((i, out))
-                except Exception:  # noqa: BLE001 - a result that cannot travel: the parent computes it
-                    data = pickle.dumps((i, ("redo", None)))
-                send.send_bytes(data)
+                send.send_bytes(_pickled((i, out), (i, ("redo", None))))
         finally:
             send.close()
             os._exit(0)  # no atexit handlers, no flushing of the parent's buffers twice
@@ -125,8 +117,8 @@ def _shared(fn, items) -> list:
 
 
 def fork_possible() -> bool:
-    """Whether :func:`beside` may fork now: :func:`helpers_possible`'s rules without asking torch
-    (which it must not import)."""
+    """Whether a process may be forked now (:func:`beside`; and :func:`helpers_possible`, which also asks
+    torch): Linux, two cores or more, not already in a helper, ``MESHREG_WORKERS`` not 1. Imports no torch."""
     from meshreg import cpu
 
     if _IN_HELPER or not sys.platform.startswith("linux") or os.environ.get("MESHREG_WORKERS", "") == "1":
@@ -157,11 +149,7 @@ class Beside:
                     out = ("ok", fn(*args))
                 except BaseException as exc:  # noqa: BLE001 - raised again in the parent
                     out = ("error", _portable(exc))
-                try:
-                    data = pickle.dumps(out)
-                except Exception:  # noqa: BLE001 - a result that cannot travel: the parent computes it
-                    data = pickle.dumps(("redo", None))
-                send.send_bytes(data)
+                send.send_bytes(_pickled(out, ("redo", None)))
             finally:
                 send.close()
                 os._exit(0)
@@ -195,6 +183,14 @@ def beside(fn, *args) -> Beside:
     ``fn`` must leave torch alone if this process has not imported it: it would then start torch's
     threads in the fork only. Its result must pickle (else it is computed again here)."""
     return Beside(fn, args, fork_possible())
+
+
+def _pickled(message, instead) -> bytes:
+    """``message`` pickled, or ``instead`` where it cannot be (a result that cannot travel: the parent computes it)."""
+    try:
+        return pickle.dumps(message)
+    except Exception:  # noqa: BLE001
+        return pickle.dumps(instead)
 
 
 def _portable(exc: BaseException) -> BaseException:
