@@ -56,10 +56,28 @@ def test_ply_reader_matches_trimesh(tmp_path, rng):
             if a is not None:
                 np.testing.assert_array_equal(a, b)
                 assert a.dtype == b.dtype
-    ascii_ply = tmp_path / "ascii.ply"
-    ascii_ply.write_bytes(files["mesh"].export(file_type="ply", encoding="ascii"))
-    assert read_ply(ascii_ply) is None  # trimesh's to read
-    np.testing.assert_allclose(load_scan(ascii_ply).points, v, atol=1e-6)
+    # ASCII: meshes, clouds with colours, clouds with normals; the same as trimesh's reading (which rounds to float32)
+    normals = pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    rows = "".join(" ".join(f"{x:.9g}" for x in r) + "\n" for r in np.hstack([pts, normals]))
+    header = "ply\nformat ascii 1.0\nelement vertex 300\n" + "".join(f"property double {c}\n" for c in ("x", "y", "z", "nx", "ny", "nz"))
+    (tmp_path / "ascii_normals.ply").write_text(header + "end_header\n" + rows)
+    (tmp_path / "ascii_mesh.ply").write_bytes(files["mesh"].export(file_type="ply", encoding="ascii"))
+    (tmp_path / "ascii_cloud.ply").write_bytes(files["cloud"].export(file_type="ply", encoding="ascii"))
+    for name, want in (("ascii_normals", (pts, normals, None)), ("ascii_mesh", (v, None, f)), ("ascii_cloud", (pts, None, None))):
+        p = tmp_path / f"{name}.ply"
+        ours, theirs = read_ply(p), _read_trimesh(p, ".ply")  # trimesh's path too: where read_ply declines, it reads the file
+        assert ours is not None, name
+        for a, b, w in zip(ours, theirs, want):
+            assert (a is None) == (b is None) == (w is None), name
+            if a is not None:
+                assert a.dtype == b.dtype
+                np.testing.assert_allclose(a, w, atol=1e-6)
+                np.testing.assert_allclose(b, w, atol=1e-6)
+    quads = tmp_path / "quads.ply"  # polygons: trimesh's to read
+    quads.write_text("ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
+                     "element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3\n")
+    assert read_ply(quads) is None
+    assert load_scan(quads).faces.shape == (2, 3)
     truncated = tmp_path / "cut.ply"
     truncated.write_bytes((tmp_path / "mesh.ply").read_bytes()[:-7])
     assert read_ply(truncated) is None
@@ -93,6 +111,29 @@ def test_text_with_a_header_row(tmp_path, ext, delim, rng):
     np.testing.assert_allclose(load_scan(p).points, pts, atol=1e-6)
 
 
+@pytest.mark.parametrize("layout", ["pts", "cloudcompare", "colours", "semicolons", "normals"])
+def test_text_layouts_of_scanners(tmp_path, layout, rng):
+    """The text layouts scanners and tools write: a PTS file (its point count first, then x y z intensity r g b), CloudCompare's
+    x y z r g b nx ny nz, colours in [0, 1] where normals would be, semicolons; normals only where the columns are unit vectors."""
+    pts = rng.normal(size=(300, 3))
+    nrm = pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    rgb = rng.integers(0, 256, size=(300, 3))
+    cols, head, delim, ext, want = {
+        "pts": ([pts, rng.integers(-2048, 2048, size=(300, 1)), rgb], "300\n", " ", ".pts", None),
+        "cloudcompare": ([pts, rgb, nrm], "//X Y Z R G B Nx Ny Nz\n", " ", ".txt", nrm),
+        "colours": ([pts, rgb / 255.0], "", " ", ".xyz", None),
+        "semicolons": ([pts, nrm], "", ";", ".txt", nrm),
+        "normals": ([pts, nrm], "x,y,z,nx,ny,nz\n", ",", ".csv", nrm),
+    }[layout]
+    body = "".join(delim.join(f"{c:.6f}" for c in row) + "\n" for row in np.hstack(cols))
+    s = load_scan(_write(tmp_path, f"scan{ext}", head + body))
+    np.testing.assert_allclose(s.points, pts, atol=1e-6)
+    if want is None:
+        assert s.normals is None
+    else:
+        np.testing.assert_allclose(s.normals, want, atol=1e-6)
+
+
 def _write(tmp_path, name, content):
     p = tmp_path / name
     p.write_bytes(content if isinstance(content, bytes) else content.encode())
@@ -112,6 +153,8 @@ BAD = {
     "collinear.xyz": "\n".join(f"{i} {2*i} {3*i}" for i in range(300)),
     "identical.xyz": "\n".join(["1 1 1"] * 300),
     "words.xyz": "a b c\nd e f\n",
+    "nan_ascii.ply": "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\nnan 1 2\n1 1 1\n",
+    "words_ascii.ply": "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\na b c\n",
     "truncated_ascii.ply": "ply\nformat ascii 1.0\nelement vertex 100\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 1 1\n",
     "badfaces.obj": "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n",
     "wrongshape.npy": None,

@@ -1,10 +1,12 @@
-"""Binary little-endian PLY, the common layout of scanners' point clouds and meshes, read and written
-without trimesh (whose import is ~0.3 s of a ``register`` run).
+"""Binary little-endian and ASCII PLY, the common layouts of scanners' point clouds and meshes, read
+(and binary written) without trimesh (whose import is ~0.3 s of a ``register`` run).
 
 :func:`read_ply` handles a vertex element (any numeric ``x``, ``y``, ``z``, optional ``nx``, ``ny``,
 ``nz``, other properties skipped) and an optional face element of triangles only (one list property).
-Anything else (ASCII, big-endian, polygons, other elements, a size that does not add up) returns None,
+Anything else (big-endian, polygons, other elements, a size that does not add up) returns None,
 and the caller reads the file with trimesh as before, so odd and broken files behave as they did.
+An ASCII file's values are read as numbers (``nan`` and ``inf`` too, which the scan's checks then
+refuse with their own message); a value that is not a number raises ValueError.
 """
 from __future__ import annotations
 
@@ -17,8 +19,9 @@ MAX_HEADER = 1 << 16  # bytes: a longer header is not one this reader handles
 
 
 def _header(data: bytes):
-    """The header's elements [(name, count, [(property, type) or (property, (count type, index type))])] and
-    the data's offset; None if it is not a binary little-endian PLY of known types."""
+    """The header's elements [(name, count, [(property, type) or (property, (count type, index type))])],
+    the data's offset and whether it is ASCII; None if it is not a binary little-endian or ASCII PLY of
+    known types."""
     end = data.find(b"end_header", 0, MAX_HEADER)
     if not data.startswith(b"ply") or end < 0:
         return None
@@ -41,21 +44,21 @@ def _header(data: bytes):
             elements[-1][2].append((w[4], (_TYPES[w[2]], _TYPES[w[3]])))
         else:
             return None
-    if fmt != ["binary_little_endian", "1.0"]:
+    if fmt not in (["binary_little_endian", "1.0"], ["ascii", "1.0"]):
         return None
-    return elements, nl + 1
+    return elements, nl + 1, fmt[0] == "ascii"
 
 
 def read_ply(path) -> tuple | None:
     """(points (N, 3) float64, normals (N, 3) float64 or None, faces (M, 3) int64 or None) of a binary
-    little-endian PLY point cloud or triangle mesh, or None where this reader does not handle the file
+    little-endian or ASCII PLY point cloud or triangle mesh, or None where this reader does not handle the file
     (see the module's description). A mesh's vertex normals are not returned (as with trimesh's reader)."""
     with open(path, "rb") as f:
         data = f.read()
     head = _header(data)
     if head is None:
         return None
-    elements, offset = head
+    elements, offset, ascii = head
     names = [e[0] for e in elements]
     if names not in (["vertex"], ["vertex", "face"]):
         return None
@@ -65,6 +68,8 @@ def read_ply(path) -> tuple | None:
     fields = [p for p, _ in props]
     if not {"x", "y", "z"} <= set(fields) or len(set(fields)) != len(fields):
         return None
+    if ascii:
+        return _read_ascii(data[offset:], elements, fields)
     vtype = np.dtype([(p, "<" + t) for p, t in props])
     end = offset + n_v * vtype.itemsize
     faces = None
@@ -84,10 +89,43 @@ def read_ply(path) -> tuple | None:
         return None
     v = np.frombuffer(data, vtype, n_v, offset)
     points = np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float64)
-    normals = None
-    if faces is None and {"nx", "ny", "nz"} <= set(fields):
-        normals = np.stack([v["nx"], v["ny"], v["nz"]], axis=1).astype(np.float64)
-    return points, normals, faces
+    return points, _normals(faces, fields, lambda p: v[p]), faces
+
+
+def _normals(faces, fields, column):
+    """A point cloud's normals (N, 3) float64 from its ``nx``, ``ny``, ``nz`` columns (``column``: name -> (N,)), or None
+    (a mesh, or no normals)."""
+    if faces is not None or not {"nx", "ny", "nz"} <= set(fields):
+        return None
+    return np.stack([column("nx"), column("ny"), column("nz")], axis=1).astype(np.float64)
+
+
+def _read_ascii(body: bytes, elements, fields) -> tuple | None:
+    """:func:`read_ply` on the data of an ASCII PLY (``body``: the bytes after the header): every value a
+    whitespace-separated token, a vertex's in ``fields`` order, a face as its count (3) and three indices."""
+    n_v, n_f = elements[0][1], elements[1][1] if len(elements) == 2 else 0
+    if len(elements) == 2 and (len(elements[1][2]) != 1 or not isinstance(elements[1][2][0][1], tuple)):
+        return None
+    tokens = body.split()
+    k = n_v * len(fields)
+    if len(tokens) != k + 4 * n_f:  # truncated, extra data, or polygons other than triangles
+        return None
+    try:
+        v = np.array(tokens[:k]).astype(np.float64).reshape(n_v, len(fields))
+    except ValueError:
+        raise ValueError("a vertex value is not a number") from None
+    faces = None
+    if len(elements) == 2:
+        try:
+            rec = np.array(tokens[k:]).astype(np.int64).reshape(n_f, 4) if n_f else np.zeros((0, 4), np.int64)
+        except ValueError:
+            raise ValueError("a face index is not a whole number") from None
+        if not (rec[:, 0] == 3).all():
+            return None
+        faces = rec[:, 1:] if n_f else None
+    col = {p: v[:, j] for j, p in enumerate(fields)}
+    points = np.stack([col["x"], col["y"], col["z"]], axis=1)
+    return points, _normals(faces, fields, col.__getitem__), faces
 
 
 def write_ply(path, vertices: np.ndarray, faces: np.ndarray | None = None, normals: np.ndarray | None = None) -> None:

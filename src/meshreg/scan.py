@@ -147,34 +147,53 @@ def _read_numpy(path: Path):
 
 
 def _read_text(path: Path):
+    """A text point cloud: one point a row, the first three columns x, y, z; the delimiter a comma, a semicolon or
+    whitespace; a row naming the columns ("x,y,z") and a PTS file's first row (its point count) skipped. Normals
+    are the first three later columns that are unit vectors on every row (``x y z nx ny nz``, or CloudCompare's
+    ``x y z r g b nx ny nz``); colours and intensities (a PTS file's ``x y z i r g b``) are not normals."""
     import warnings
 
+    delim, skip = _text_layout(path)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        delim = "," if path.suffix.lower() == ".csv" else None
-        arr = np.loadtxt(path, delimiter=delim, comments=("#", "//"), ndmin=2, skiprows=_header_rows(path, delim))
-    if arr.shape[1] > 6:
-        arr = arr[:, :6]
-    elif arr.shape[1] in (4, 5):
-        arr = arr[:, :3]
-    points, normals = _split_columns(arr, path)
-    return points, normals, None
+        arr = np.loadtxt(path, delimiter=delim, comments=("#", "//"), ndmin=2, skiprows=skip)
+    if arr.ndim != 2 or arr.shape[1] < 3:
+        raise MeshregError(f"{path}: expected x, y, z columns, got {arr.shape[1] if arr.ndim == 2 else 0} column(s)")
+    arr = _as_float(arr, "values", path)
+    normals = None
+    for j in range(3, arr.shape[1] - 2):
+        length = np.linalg.norm(arr[:, j:j + 3], axis=1)
+        if len(arr) and np.all(np.abs(length - 1.0) < UNIT_SLACK):
+            normals = arr[:, j:j + 3].copy()
+            break
+    return arr[:, :3].copy(), normals, None
 
 
-def _header_rows(path: Path, delim: str | None) -> int:
-    """1 if the first line that is not blank or a comment names columns ("x,y,z"), else 0 (lines
-    before it are skipped by ``np.loadtxt`` anyway)."""
+UNIT_SLACK = 0.02  # a text column triple is normals if every row's length is within this of 1 (6 decimals written: ~1e-6)
+
+
+def _text_layout(path: Path) -> tuple:
+    """(delimiter for ``np.loadtxt``: "," ";" or None for whitespace, rows to skip) of a text point cloud: the delimiter of
+    the first row that is not blank or a comment (a .csv's is a comma); skipped, the rows up to a row that names the
+    columns ("x,y,z") or holds one number alone (a PTS file's point count; lines before it are skipped by
+    ``np.loadtxt`` anyway)."""
+    csv, skip = path.suffix.lower() == ".csv", 0
     with open(path, errors="replace") as f:
         for n, line in enumerate(f):
             text = line.split("#")[0].split("//")[0].strip()
             if not text:
                 continue
+            delim = "," if csv or "," in text else ";" if ";" in text else None
+            values = [v for v in text.split(delim) if v.strip()]
             try:
-                [float(v) for v in text.split(delim) if v.strip()]
-            except ValueError:
-                return n + 1
-            return 0
-    return 0
+                [float(v) for v in values]
+            except ValueError:  # a row naming the columns
+                return delim, n + 1
+            if len(values) == 1 and skip == 0:  # a count alone (PTS): the layout is the next row's
+                skip = n + 1
+                continue
+            return delim, skip
+    return ("," if csv else None), skip
 
 
 def _read_trimesh(path: Path, ext: str):
@@ -208,10 +227,10 @@ def _ply_normals(geom, n: int):
     raw = getattr(geom, "metadata", {}).get("_ply_raw")
     if not raw or "vertex" not in raw:
         return None
-    data = raw["vertex"]["data"]
-    names = data.dtype.names or ()
-    if all(k in names for k in ("nx", "ny", "nz")) and len(data) == n:
-        return np.stack([data["nx"], data["ny"], data["nz"]], axis=1).astype(np.float64)
+    data = raw["vertex"]["data"]  # a structured array (binary files), or {property: (N,) array} (ASCII files)
+    names = tuple(data) if isinstance(data, dict) else (data.dtype.names or ())
+    if all(k in names for k in ("nx", "ny", "nz")) and all(len(data[k]) == n for k in ("nx", "ny", "nz")):
+        return np.stack([np.asarray(data[k]).reshape(-1) for k in ("nx", "ny", "nz")], axis=1).astype(np.float64)
     return None
 
 
