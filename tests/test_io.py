@@ -134,6 +134,26 @@ def test_text_layouts_of_scanners(tmp_path, layout, rng):
         np.testing.assert_allclose(s.normals, want, atol=1e-6)
 
 
+def test_point_cloud_normals_in_obj_and_pcl_names(tmp_path, rng):
+    """An OBJ point cloud's ``vn`` lines, and PCL's ``normal_x normal_y normal_z`` in PLY (binary and ASCII), are its normals."""
+    from meshreg.ply import read_ply
+
+    pts = rng.normal(size=(200, 3))
+    nrm = pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    obj = _write(tmp_path, "cloud.obj", "".join(f"v {a:.6f} {b:.6f} {c:.6f}\n" for a, b, c in pts)
+                 + "".join(f"vn {a:.6f} {b:.6f} {c:.6f}\n" for a, b, c in nrm))
+    names = ("x", "y", "z", "normal_x", "normal_y", "normal_z", "curvature")
+    header = "element vertex 200\n" + "".join(f"property float {c}\n" for c in names) + "end_header\n"
+    data = np.hstack([pts, nrm, np.zeros((200, 1))])
+    binary = _write(tmp_path, "pcl.ply", ("ply\nformat binary_little_endian 1.0\n" + header).encode() + data.astype("<f4").tobytes())
+    text = _write(tmp_path, "pcl_ascii.ply", "ply\nformat ascii 1.0\n" + header + "".join(" ".join(f"{x:.6f}" for x in r) + "\n" for r in data))
+    for p in (obj, binary, text):
+        s = load_scan(p)
+        np.testing.assert_allclose(s.points, pts, atol=1e-6)
+        np.testing.assert_allclose(s.normals, nrm, atol=1e-6)
+    assert read_ply(binary) is not None and read_ply(text) is not None
+
+
 def _write(tmp_path, name, content):
     p = tmp_path / name
     p.write_bytes(content if isinstance(content, bytes) else content.encode())

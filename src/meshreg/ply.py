@@ -2,7 +2,7 @@
 (and binary written) without trimesh (whose import is ~0.3 s of a ``register`` run).
 
 :func:`read_ply` handles a vertex element (any numeric ``x``, ``y``, ``z``, optional ``nx``, ``ny``,
-``nz``, other properties skipped) and an optional face element of triangles only (one list property).
+``nz`` or ``normal_x``, ``normal_y``, ``normal_z``, other properties skipped) and an optional face element of triangles only (one list property).
 Anything else (big-endian, polygons, other elements, a size that does not add up) returns None,
 and the caller reads the file with trimesh as before, so odd and broken files behave as they did.
 An ASCII file's values are read as numbers (``nan`` and ``inf`` too, which the scan's checks then
@@ -92,12 +92,16 @@ def read_ply(path) -> tuple | None:
     return points, _normals(faces, fields, lambda p: v[p]), faces
 
 
+NORMAL_NAMES = (("nx", "ny", "nz"), ("normal_x", "normal_y", "normal_z"))  # the usual names, and PCL's
+
+
 def _normals(faces, fields, column):
-    """A point cloud's normals (N, 3) float64 from its ``nx``, ``ny``, ``nz`` columns (``column``: name -> (N,)), or None
-    (a mesh, or no normals)."""
-    if faces is not None or not {"nx", "ny", "nz"} <= set(fields):
+    """A point cloud's normals (N, 3) float64 from its ``nx``, ``ny``, ``nz`` (or ``normal_x`` ...) columns (``column``: name
+    -> (N,)), or None (a mesh, or no normals)."""
+    names = next((n for n in NORMAL_NAMES if set(n) <= set(fields)), None)
+    if faces is not None or names is None:
         return None
-    return np.stack([column("nx"), column("ny"), column("nz")], axis=1).astype(np.float64)
+    return np.stack([column(n) for n in names], axis=1).astype(np.float64)
 
 
 def _read_ascii(body: bytes, elements, fields) -> tuple | None:

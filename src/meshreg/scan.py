@@ -215,11 +215,11 @@ def _read_trimesh(path: Path, ext: str):
         normals = None
         if len(faces) == 0:
             faces = None
-            normals = _ply_normals(loaded, len(points))
+            normals = _ply_normals(loaded, len(points)) if ext != ".obj" else _obj_normals(path, len(points))
         return points, normals, faces
     if isinstance(loaded, trimesh.PointCloud):
         points = _as_float(loaded.vertices, "points", path)
-        return points, _ply_normals(loaded, len(points)), None
+        return points, _ply_normals(loaded, len(points)) if ext != ".obj" else _obj_normals(path, len(points)), None
     raise MeshregError(f"{path}: unsupported content ({type(loaded).__name__})")
 
 
@@ -228,10 +228,28 @@ def _ply_normals(geom, n: int):
     if not raw or "vertex" not in raw:
         return None
     data = raw["vertex"]["data"]  # a structured array (binary files), or {property: (N,) array} (ASCII files)
+    from meshreg.ply import NORMAL_NAMES
+
     names = tuple(data) if isinstance(data, dict) else (data.dtype.names or ())
-    if all(k in names for k in ("nx", "ny", "nz")) and all(len(data[k]) == n for k in ("nx", "ny", "nz")):
-        return np.stack([np.asarray(data[k]).reshape(-1) for k in ("nx", "ny", "nz")], axis=1).astype(np.float64)
+    for triple in NORMAL_NAMES:
+        if all(k in names for k in triple) and all(len(data[k]) == n for k in triple):
+            return np.stack([np.asarray(data[k]).reshape(-1) for k in triple], axis=1).astype(np.float64)
     return None
+
+
+def _obj_normals(path: Path, n: int):
+    """An OBJ point cloud's normals (N, 3): its ``vn`` lines, where there is one for each of its ``n`` ``v`` lines; else None."""
+    rows = []
+    with open(path, errors="replace") as f:
+        for line in f:
+            if line.startswith("vn "):
+                rows.append(line.split()[1:4])
+    if len(rows) != n:
+        return None
+    try:
+        return np.array(rows, dtype=np.float64).reshape(n, 3)
+    except ValueError:
+        return None
 
 
 def save_scan(path, points, normals=None, faces=None, forbid: tuple = ()) -> None:
