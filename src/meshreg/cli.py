@@ -135,7 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="--kind mesh: midpoint subdivisions of the remeshed body (each x4 the triangles; 3: a dense scanner's mesh)")
     s.add_argument("--camera-m", type=float, default=0.0,
                    help="--kind partial: 0, an orthographic camera; else a pinhole camera (a depth sensor) this many metres away")
-    s.add_argument("--format", default=None, help="scan file format (ply, obj, off, stl, xyz, npy, npz)")
+    s.add_argument("--format", default=None, help="scan file format (ply, obj, off, stl, xyz, pcd, npy, npz)")
 
     b = sub.add_parser("bench", help="benchmark against ground truth and trimesh's nricp_amberg")
     b.add_argument("--quick", action="store_true", help="one seed per case (under 10 minutes)")
@@ -510,7 +510,7 @@ def cmd_synth(args) -> int:
     if args.camera_m and args.kind != "partial":
         raise MeshregError(f"--camera-m is for --kind partial (one view); got --kind {args.kind}")
     fmt = args.format or ("ply" if args.kind != "mesh" else "obj")
-    if args.kind == "mesh" and fmt in ("xyz", "npy", "txt"):
+    if args.kind == "mesh" and fmt in ("xyz", "npy", "txt", "pcd"):
         raise MeshregError(f"--format {fmt} cannot hold a mesh; use ply, obj, off, stl or npz")
     if args.family == "body":
         wideness, stance = _pose_option(args.pose)

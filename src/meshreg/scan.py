@@ -14,7 +14,7 @@ import numpy as np
 from meshreg.errors import MeshregError
 
 MESH_FORMATS = (".obj", ".ply", ".off", ".stl", ".glb", ".gltf")
-POINT_FORMATS = (".ply", ".xyz", ".txt", ".csv", ".pts", ".npy", ".npz")
+POINT_FORMATS = (".ply", ".xyz", ".txt", ".csv", ".pts", ".pcd", ".npy", ".npz")
 SUPPORTED = tuple(sorted(set(MESH_FORMATS + POINT_FORMATS)))
 MIN_POINTS = 100
 MAX_POINTS = 50_000_000
@@ -81,7 +81,7 @@ def validate(scan: Scan) -> None:
 
 
 def load_scan(path: str | os.PathLike) -> Scan:
-    """Read a mesh (OBJ, PLY, OFF, STL, GLB) or point cloud (PLY, XYZ/TXT, NPY/NPZ).
+    """Read a mesh (OBJ, PLY, OFF, STL, GLB) or point cloud (PLY, XYZ/TXT/CSV/PTS, PCD, NPY/NPZ).
 
     Returns a validated :class:`Scan`; raises :class:`MeshregError` with one line otherwise.
     The file is only read, never modified.
@@ -101,6 +101,10 @@ def load_scan(path: str | os.PathLike) -> Scan:
             points, normals, faces = _read_numpy(path)
         elif ext in (".xyz", ".txt", ".csv", ".pts"):
             points, normals, faces = _read_text(path)
+        elif ext == ".pcd":
+            from meshreg.pcd import read_pcd
+
+            (points, normals), faces = read_pcd(path), None
         else:
             from meshreg.ply import read_ply
 
@@ -279,6 +283,12 @@ def save_scan(path, points, normals=None, faces=None, forbid: tuple = ()) -> Non
             from meshreg.ply import write_ply
 
             write_ply(tmp, points, faces, None if faces is not None else normals)
+        elif ext == ".pcd":
+            from meshreg.pcd import write_pcd
+
+            if faces is not None:
+                raise MeshregError(f"{path}: PCD holds points only; write a mesh as .ply, .obj or .npz")
+            write_pcd(tmp, points, normals)
         elif ext in MESH_FORMATS:
             import trimesh
 
