@@ -1,4 +1,5 @@
 """LVD: network shapes and gradients, the distance grid, training, shipped weights, descent."""
+import dataclasses
 import json
 
 import numpy as np
@@ -436,6 +437,34 @@ def test_reset_stage_puts_back_an_arm_fitted_far_from_its_place():
     fixed, score, kept = hybrid.repair_limbs(wrong, s_wrong, scan, opts, Deadline(), (hybrid.RESETS,), 1)
     assert err(wrong) > 0.15 and kept == ["arm.L at rest"], (err(wrong), kept)
     assert err(fixed) < 0.02 and score < 0.5 * s_wrong, (err(fixed), err(wrong), score, s_wrong)
+
+
+def test_reset_stage_puts_back_a_hand_bent_onto_the_body():
+    """A body whose right hand is fitted bent at the wrist, lying on the thigh beside it, where the truth's hangs straight
+    (held-out 9909: the hand 120 mm off, the fit explaining the scan as well as a perfect one) is repaired by the reset
+    stage's hand at rest; the refinement alone does not unbend it."""
+    from meshreg import anny_fit, body
+    from meshreg.anny_params import AnnyParams
+    from meshreg.api import fit_score
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+
+    opts = anny_fit.FitOptions(iters=(10, 20, 30), scan_rounds=6)
+    labels = body.bone_labels()
+    truth_p = AnnyParams.neutral()
+    truth_p.pose[labels.index("upperarm01.R"), 1] = -0.4  # the arm lowered, the elbow bent: no arm or forearm reset gives it
+    truth_p.pose[labels.index("lowerarm01.R"), 0] = 0.9
+    truth = truth_p.vertices(canonical=True)
+    scan = _vertex_scan(truth)
+    wrong = dataclasses.replace(truth_p, pose=truth_p.pose.copy())
+    wrong.pose[labels.index("wrist.R"), 2] = 1.4  # the hand folded at the wrist
+    wrong = anny_fit.refine_to_scan(wrong, scan.points, None, None, opts, Deadline(), scan.normals)
+    hand = body.vertex_sided_parts() == body.SIDED_PART_NAMES.index("right hand")
+    err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1)[hand].mean()
+    s_wrong = fit_score(wrong.vertices(canonical=True), scan.points)
+    fixed, score, kept = hybrid.repair_limbs(wrong, s_wrong, scan, opts, Deadline(), (hybrid.RESETS,), 1)
+    assert err(wrong) > 0.025 and "hand.R at rest" in kept, (err(wrong), kept)
+    assert err(fixed) < 0.01 and score < s_wrong, (err(fixed), err(wrong), score, s_wrong)
 
 
 def test_refinement_stopped_early_is_the_shorter_refinement():

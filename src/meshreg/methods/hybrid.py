@@ -35,9 +35,10 @@
    put the body front-to-back; measured on 18 wide scans, 464.5 -> 25.2, 397.1 -> 10.9 and 323.4 ->
    67.8 mm) or, the better of the two, its upper body alone turned round (``UPPER_FLIP``: the confusion above the hips
    only; measured on fresh wide 8004, 254.2 -> 1.9 mm, BENCHMARKS "Session 31"), then the legs, or the arms,
-   swapped left for right (crossed limbs), then a lower leg, forearm or whole
-   arm put back at rest (a knee or elbow bent the wrong way; an arm fitted far from its place: measured on
-   fresh wide 8002, 109.2 -> 7.9 mm, BENCHMARKS "Session 20"), then a whole arm or leg pointed at the scan's
+   swapped left for right (crossed limbs), then a lower leg, forearm, whole
+   arm or hand put back at rest (a knee or elbow bent the wrong way; an arm fitted far from its place: measured on
+   fresh wide 8002, 109.2 -> 7.9 mm, BENCHMARKS "Session 20"; a hand bent at the wrist onto the body or a leg: held-out
+   9909, 16.8 -> 2.2 mm, "Session 37"), then a whole arm or leg pointed at the scan's
    points the body leaves unexplained within its reach (``REACHES``: a limb fitted far from its points, held
    there by the points it lies on; unseen wide 8203, BENCHMARKS "Session 32"), then the neck and head turned the other way
    (``HEAD_MIRROR``) or put back at rest (``HEAD_STAGE``), again while a pass keeps a move; a move
@@ -158,8 +159,9 @@ UPPER_FLIP = "upper body turned round"  # ... and its rival there: the spine and
 UPPER_TOP = "spine05"  # the upper body's top bone (the lowest of the spine: all of it, the neck, head and arms lie below it)
 SWAPS = ("legs swapped", "arms swapped")  # its second
 RESETS = ("lower leg.L at rest", "lower leg.R at rest", "forearm.L at rest", "forearm.R at rest", "arm.L at rest",
-          "arm.R at rest")  # its third (the whole leg at rest measured too, session 20: never kept, 3-9 s more a scan)
-SINGLE_VIEW_RESETS = RESETS[2:]  # the single views' second stage: the forearms and whole arms at rest (BENCHMARKS "Session 26")
+          "arm.R at rest", "hand.L at rest", "hand.R at rest")  # its third (the whole leg at rest measured too, session 20: never
+# kept, 3-9 s more a scan; a hand at rest since session 37: a wrist bent onto the body or a leg beside it, held-out 9909 16.8 -> 2.2 mm)
+SINGLE_VIEW_RESETS = RESETS[2:6]  # the single views' second stage: the forearms and whole arms at rest (BENCHMARKS "Session 26")
 HEAD_RESET = "head at rest"  # the single views' first move: the neck and head (and the eyes) at rest
 HEAD_MIRROR = "head turned the other way"  # the neck and head's turn and tilt mirrored left for right
 HEAD_STAGE = (HEAD_MIRROR, HEAD_RESET)  # the full scans' last stage, and their only one from HEAD_REPAIR_SCORE up to REPAIR_SCORE
@@ -175,7 +177,7 @@ STAGES = ((FLIP, UPPER_FLIP), SWAPS, RESETS, REACHES, HEAD_STAGE)
 HEAD_BONES = ("neck01", "neck02", "neck03", "head")
 RESET_TOP = {"lower leg.L at rest": "lowerleg01.L", "lower leg.R at rest": "lowerleg01.R", "forearm.L at rest": "lowerarm01.L",
              "forearm.R at rest": "lowerarm01.R", "arm.L at rest": "upperarm01.L", "arm.R at rest": "upperarm01.R",
-             HEAD_RESET: "neck01"}  # reset move -> the top bone it puts at rest
+             HEAD_RESET: "neck01", "hand.L at rest": "wrist.L", "hand.R at rest": "wrist.R"}  # reset move -> the top bone it puts at rest
 
 
 def descendants(bone: str) -> np.ndarray:
