@@ -68,6 +68,8 @@ def read_ply(path) -> tuple | None:
     fields = [p for p, _ in props]
     if not {"x", "y", "z"} <= set(fields) or len(set(fields)) != len(fields):
         return None
+    if len(elements) == 2 and (len(elements[1][2]) != 1 or not isinstance(elements[1][2][0][1], tuple)):
+        return None  # a face element other than one list of vertex indices
     if ascii:
         return _read_ascii(data[offset:], elements, fields)
     vtype = np.dtype([(p, "<" + t) for p, t in props])
@@ -75,8 +77,6 @@ def read_ply(path) -> tuple | None:
     faces = None
     if len(elements) == 2:
         _, n_f, fprops = elements[1]
-        if len(fprops) != 1 or not isinstance(fprops[0][1], tuple):
-            return None
         count_t, index_t = fprops[0][1]
         ftype = np.dtype([("n", "<" + count_t), ("i", "<" + index_t, 3)])
         if len(data) != end + n_f * ftype.itemsize:
@@ -108,8 +108,6 @@ def _read_ascii(body: bytes, elements, fields) -> tuple | None:
     """:func:`read_ply` on the data of an ASCII PLY (``body``: the bytes after the header): every value a
     whitespace-separated token, a vertex's in ``fields`` order, a face as its count (3) and three indices."""
     n_v, n_f = elements[0][1], elements[1][1] if len(elements) == 2 else 0
-    if len(elements) == 2 and (len(elements[1][2]) != 1 or not isinstance(elements[1][2][0][1], tuple)):
-        return None
     tokens = body.split()
     k = n_v * len(fields)
     if len(tokens) != k + 4 * n_f:  # truncated, extra data, or polygons other than triangles

@@ -161,7 +161,7 @@ SWAPS = ("legs swapped", "arms swapped")  # its second
 RESETS = ("lower leg.L at rest", "lower leg.R at rest", "forearm.L at rest", "forearm.R at rest", "arm.L at rest",
           "arm.R at rest", "hand.L at rest", "hand.R at rest")  # its third (the whole leg at rest measured too, session 20: never
 # kept, 3-9 s more a scan; a hand at rest since session 37: a wrist bent onto the body or a leg beside it, held-out 9909 16.8 -> 2.2 mm)
-SINGLE_VIEW_RESETS = RESETS[2:6]  # the single views' second stage: the forearms and whole arms at rest (BENCHMARKS "Session 26")
+SINGLE_VIEW_RESETS = tuple(m for m in RESETS if m.startswith(("forearm.", "arm.")))  # the single views' second stage: the forearms and whole arms at rest (BENCHMARKS "Session 26")
 HEAD_RESET = "head at rest"  # the single views' first move: the neck and head (and the eyes) at rest
 HEAD_MIRROR = "head turned the other way"  # the neck and head's turn and tilt mirrored left for right
 HEAD_STAGE = (HEAD_MIRROR, HEAD_RESET)  # the full scans' last stage, and their only one from HEAD_REPAIR_SCORE up to REPAIR_SCORE
