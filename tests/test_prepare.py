@@ -99,3 +99,26 @@ def test_a_single_view_with_inward_normals_is_turned(anny):
     inward = prepare.prepare_target(Scan(points=scan.points, normals=-scan.normals), frame, rng=np.random.default_rng(0))
     assert not as_made.normals_flipped and inward.normals_flipped
     np.testing.assert_array_equal(inward.normals, as_made.normals)
+
+
+def test_a_body_part_seen_apart_from_the_rest_is_not_stray(anny):
+    """A single view shows this body's left hand apart from the rest (its wrist hidden): a cluster of
+    ~500 points, 1.7% of the largest, which the stray filter once dropped (clusters under 2% of the
+    largest were stray), while the fit needs it. Stray points scattered round a body still go."""
+    from scipy.spatial import cKDTree
+
+    from meshreg import body
+
+    case = body_case(6034, SynthOptions(kind="partial", wideness=0.35, yaw_deg=None, noise_mm=3.0, n_points=40_000))
+    target = prepare.prepare_target(case.scan, prepare.make_frame(case.scan), rng=np.random.default_rng(0))
+    parts = body.vertex_sided_parts()
+    _, nearest = cKDTree(case.gt).query(case.scan.points)
+    hand = parts[nearest] == list(body.SIDED_PART_NAMES).index("left hand")
+    assert hand.sum() > 300
+    assert np.isin(np.flatnonzero(hand), target.kept_raw).mean() > 0.99
+    assert target.removed["stray"] < 20
+    strays = body_case(6034, SynthOptions(kind="partial", wideness=0.35, yaw_deg=None, noise_mm=3.0, n_points=40_000,
+                                          stray=300)).scan
+    cleaned = prepare.prepare_target(strays, prepare.make_frame(strays), rng=np.random.default_rng(0))
+    assert cleaned.removed["stray"] >= 250
+    assert np.isin(np.flatnonzero(hand), cleaned.kept_raw).mean() > 0.99

@@ -286,8 +286,17 @@ def _floor_mask(pts: np.ndarray, size: float) -> np.ndarray:
     return nothing
 
 
+STRAY_CLUSTER = 20  # points (of the up to 30,000 the graph is built on): a smaller cluster of the radius graph is stray
+STRAY_SHARE = 0.001  # ... and so is one with less than this share of the largest cluster's points
+
+
 def _stray_mask(pts: np.ndarray, keep: np.ndarray, size: float) -> np.ndarray:
-    """Points not connected to the main surface: small clusters of a radius graph."""
+    """Points not connected to the main surface: small clusters of a radius graph (under ``STRAY_CLUSTER``
+    points or ``STRAY_SHARE`` of the largest). Stray points lie apart, one to a few per cluster; a body part
+    the scan shows apart from the rest (a single view's hand beyond its occluded wrist, a foot behind the
+    other leg) is a cluster of its own of hundreds of points, 0.1-2% of the largest (measured on 48
+    single views: 20 lost a hand, a foot or a piece of arm or torso, 27-881 points, when clusters under 2%
+    were stray; BENCHMARKS "Session 38")."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -301,7 +310,7 @@ def _stray_mask(pts: np.ndarray, keep: np.ndarray, size: float) -> np.ndarray:
     g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(p), len(p)))
     n_comp, labels = connected_components(g, directed=False)
     sizes = np.bincount(labels)
-    good = sizes[labels] >= max(0.02 * sizes.max(), 20)
+    good = sizes[labels] >= max(STRAY_SHARE * sizes.max(), STRAY_CLUSTER)
     # every point takes the verdict of its nearest subsample point
     dnn, nn = tree.query(pts[idx], k=1, workers=-1)
     mask = np.zeros(len(pts), bool)
