@@ -117,8 +117,31 @@ def test_a_body_part_seen_apart_from_the_rest_is_not_stray(anny):
     assert hand.sum() > 300
     assert np.isin(np.flatnonzero(hand), target.kept_raw).mean() > 0.99
     assert target.removed["stray"] < 20
+    # kept apart from the main surface: the fit sees the hand, LVD does not (were it an object, it would throw LVD off)
+    on_hand = hand[target.kept_raw]
+    assert target.apart[on_hand].mean() > 0.99 and target.apart[~on_hand].mean() < 0.001
+    assert len(target.main_points) == (~target.apart).sum()
     strays = body_case(6034, SynthOptions(kind="partial", wideness=0.35, yaw_deg=None, noise_mm=3.0, n_points=40_000,
                                           stray=300)).scan
     cleaned = prepare.prepare_target(strays, prepare.make_frame(strays), rng=np.random.default_rng(0))
     assert cleaned.removed["stray"] >= 250
     assert np.isin(np.flatnonzero(hand), cleaned.kept_raw).mean() > 0.99
+
+
+def test_a_small_object_beside_the_body_is_kept_apart_from_what_lvd_sees(anny):
+    """A 6 cm ball of 400 points 60 cm beside a full scan: kept (a cluster of 1% of the body's points could be
+    a body part), but apart: LVD centred on the scan with the ball in it was thrown off (442 mm V2V, against
+    2.2 mm with the ball removed; 2.3 mm with LVD on the main surface, BENCHMARKS "Session 38")."""
+    rng = np.random.default_rng(3)
+    case = body_case(41100, SynthOptions(kind="points", wideness=0.35, yaw_deg=None, noise_mm=3.0, n_points=40_000))
+    p, n = case.scan.points, case.scan.normals
+    d = rng.normal(size=(400, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    centre = p.mean(0) + np.array([(p[:, 0] - p[:, 0].mean()).max() + 0.6, 0.0, 0.0])
+    scan = Scan(points=np.vstack([p, centre + 0.06 * d]), normals=np.vstack([n, d]))
+    target = prepare.prepare_target(scan, prepare.make_frame(scan), rng=np.random.default_rng(0))
+    in_ball = np.linalg.norm(target.points - centre, axis=1) < 0.07
+    assert in_ball.sum() > 300 and target.removed["stray"] < 20
+    np.testing.assert_array_equal(target.apart, in_ball)
+    plain = prepare.prepare_target(case.scan, prepare.make_frame(case.scan), rng=np.random.default_rng(0))
+    assert plain.apart is None and plain.main_points is plain.points

@@ -115,14 +115,14 @@ def _register(scan, template, method, landmarks, units, up, options, progress, s
 
     if tmpl.name not in ("anny", "anny-hand"):
         raise MeshregError(f"--method {method} is trained for the anny and anny-hand templates; use --method nicp with other templates")
-    from meshreg.methods.lvd.infer import load_model, predict
+    from meshreg.methods.lvd.infer import load_model, predict_target
 
     t = time.perf_counter()
     model = load_model(template=tmpl.name)
     timings["lvd_load"] = time.perf_counter() - t
     if method == "lvd":
         t = time.perf_counter()
-        lvd_verts, lvd_conf, lvd_info = predict(model, target.points, tmpl)
+        lvd_verts, lvd_conf, lvd_info = predict_target(model, target, tmpl)
         timings["lvd"] = time.perf_counter() - t
         deadline.check("LVD")
         return done(_finish(scan, frame, tmpl, target, lvd_verts, lvd_conf, None, method,
@@ -177,7 +177,7 @@ def _resolve_up(scan, frame, target, tmpl, units, seed, deadline, timings, progr
 
     def score(up):
         deadline.check("testing the up axis")
-        return round(1000 * hybrid.start_score(model, target.points @ prepare.up_rotation(up).T, tmpl), 1)
+        return round(1000 * hybrid.start_score(model, target.main_points @ prepare.up_rotation(up).T, tmpl), 1)
 
     axes = ["z"] + cands
     scores = dict(zip(axes, parallel.map_tasks(score, axes)))  # independent: both cores (meshreg.parallel)

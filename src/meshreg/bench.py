@@ -172,7 +172,7 @@ def lvd_convergence(quick: bool = True, cases=None) -> dict:
     over cases; cases that converge early keep their last value).
     """
     from meshreg import body, prepare
-    from meshreg.methods.lvd.infer import load_model, predict
+    from meshreg.methods.lvd.infer import load_model, predict_target
     from meshreg.template import load_template
 
     tmpl, model, parts = load_template("anny"), load_model(), body.vertex_parts()
@@ -184,7 +184,7 @@ def lvd_convergence(quick: bool = True, cases=None) -> dict:
         frame = prepare.make_frame(case.scan)
         target = prepare.prepare_target(case.scan, frame)
         gt = frame.to_canonical(case.gt)
-        _, _, info = predict(model, target.points, tmpl, trajectory=True)
+        _, _, info = predict_target(model, target, tmpl, trajectory=True)
         errs = np.array([np.linalg.norm(t - gt, axis=1) * 1000 for t in info["trajectory"]])  # (T, V) mm
         curves.append(errs)
     n = max(len(c) for c in curves)

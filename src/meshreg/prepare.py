@@ -52,7 +52,9 @@ class Target:
     raw scan points that survived cleaning (point clouds; None for meshes, which are resampled);
     outward: (N, 3) at each border point the unit tangent pointing out of the surface
     (:func:`meshreg.geometry.border_outward`), zero elsewhere; normals_flipped: the scan's normals
-    (a mesh's from its faces' winding, or a point cloud's own) pointed inward and were turned round.
+    (a mesh's from its faces' winding, or a point cloud's own) pointed inward and were turned round;
+    apart: (N,) bool, the points of the small clusters kept apart from the main surface (:func:`_stray_mask`),
+    None where there are none.
     """
 
     points: np.ndarray
@@ -64,6 +66,13 @@ class Target:
     kept_raw: np.ndarray | None = None
     outward: np.ndarray | None = None
     normals_flipped: bool = False
+    apart: np.ndarray | None = None
+
+    @property
+    def main_points(self) -> np.ndarray:
+        """(M, 3) the points without those kept ``apart``: what LVD sees (a body part the scan shows apart
+        helps the fit, but an object beside the body, were it one, would throw LVD off; BENCHMARKS "Session 38")."""
+        return self.points if self.apart is None else self.points[~self.apart]
 
 
 def target_from_points(points: np.ndarray, normals: np.ndarray) -> Target:
@@ -178,16 +187,18 @@ def prepare_target(
         normals = None if scan.normals is None else geometry._normalise(frame.vectors_to_canonical(scan.normals[raw_idx]))
         border = None
     keep = np.ones(len(pts), dtype=bool)
+    apart = np.zeros(len(pts), dtype=bool)
     size = float(np.ptp(pts, axis=0).max())
     if remove_floor:
         floor = _floor_mask(pts, size)
         removed["floor"] = int(floor.sum())
         keep &= ~floor
     if remove_outliers:
-        stray = _stray_mask(pts, keep, size)
+        stray, apart = _stray_mask(pts, keep, size)
         removed["stray"] = int(stray.sum())
         keep &= ~stray
     pts = pts[keep]
+    apart = apart[keep]
     normals = None if normals is None else normals[keep]
     border = None if border is None else border[keep]
     kept_raw = None if raw_idx is None else raw_idx[keep]
@@ -201,6 +212,7 @@ def prepare_target(
         pts = pts[idx]
         normals = None if normals is None else normals[idx]
         border = None if border is None else border[idx]
+        apart = apart[idx]
     if scan.is_mesh and MESH_NORMALS == "pca" and normals is not None:  # the surface's normals at the scale of the points kept
         normals = geometry.oriented_pca_normals(pts, normals)
     if normals is None or not np.isfinite(normals).all() or (np.linalg.norm(normals, axis=1) < 0.5).mean() > 0.01:
@@ -211,7 +223,7 @@ def prepare_target(
     if border is None:
         border = geometry.border_points(pts, normals)
     return Target(points=pts, normals=normals, border=border, frame=frame, removed=removed, n_raw=n_raw, kept_raw=kept_raw,
-                  outward=_outward(pts, normals, border), normals_flipped=flipped)
+                  outward=_outward(pts, normals, border), normals_flipped=flipped, apart=apart if apart.any() else None)
 
 
 def _voxel_for(pts: np.ndarray, count: int) -> float:
@@ -288,15 +300,20 @@ def _floor_mask(pts: np.ndarray, size: float) -> np.ndarray:
 
 STRAY_CLUSTER = 20  # points (of the up to 30,000 the graph is built on): a smaller cluster of the radius graph is stray
 STRAY_SHARE = 0.001  # ... and so is one with less than this share of the largest cluster's points
+STRAY_MAIN = 0.02  # a cluster under this share of the largest's points is kept apart from the main surface (Target.apart)
 
 
-def _stray_mask(pts: np.ndarray, keep: np.ndarray, size: float) -> np.ndarray:
-    """Points not connected to the main surface: small clusters of a radius graph (under ``STRAY_CLUSTER``
-    points or ``STRAY_SHARE`` of the largest). Stray points lie apart, one to a few per cluster; a body part
+def _stray_mask(pts: np.ndarray, keep: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) bool twice: the points not connected to the main surface, small clusters of a radius graph (under
+    ``STRAY_CLUSTER`` points or ``STRAY_SHARE`` of the largest), and those kept apart from it (clusters under
+    ``STRAY_MAIN`` of the largest, :attr:`Target.apart`). Stray points lie apart, one to a few per cluster; a body part
     the scan shows apart from the rest (a single view's hand beyond its occluded wrist, a foot behind the
     other leg) is a cluster of its own of hundreds of points, 0.1-2% of the largest (measured on 48
     single views: 20 lost a hand, a foot or a piece of arm or torso, 27-881 points, when clusters under 2%
-    were stray; BENCHMARKS "Session 38")."""
+    were stray; and 3 of 28 cut scans, a hand beyond the cut forearm). Such a part can lie an arm's length from
+    the rest (a hand at the end of an arm the view hides: 0.39 of the scan's extent), so a cluster's distance does
+    not tell it from an object beside the body; a small object kept costs time, not accuracy (a 6 cm ball of
+    400-700 points 15-60 cm beside a body: V2V within 0.2 mm, 10-15 -> 54-82 s on full scans; BENCHMARKS "Session 38")."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -311,8 +328,10 @@ def _stray_mask(pts: np.ndarray, keep: np.ndarray, size: float) -> np.ndarray:
     n_comp, labels = connected_components(g, directed=False)
     sizes = np.bincount(labels)
     good = sizes[labels] >= max(STRAY_SHARE * sizes.max(), STRAY_CLUSTER)
+    main = sizes[labels] >= STRAY_MAIN * sizes.max()
     # every point takes the verdict of its nearest subsample point
     dnn, nn = tree.query(pts[idx], k=1, workers=-1)
-    mask = np.zeros(len(pts), bool)
+    mask, apart = np.zeros(len(pts), bool), np.zeros(len(pts), bool)
     mask[idx] = ~good[nn] | (dnn > r)
-    return mask
+    apart[idx] = ~mask[idx] & ~main[nn]
+    return mask, apart

@@ -541,23 +541,34 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
     predictions = cache.setdefault("lvd", {})  # by view: LVD's output
     explained = cache.setdefault("anny", {})  # by view: (score, params, rough score) of its explained body
 
+    def lvd_and_fit(deg, points):
+        """LVD's view ``deg`` of ``points`` and its body explained by Anny: (prediction, (score, params, rough score))."""
+        t = time.perf_counter()
+        prediction = lvd_view(model, points, tmpl, deg)
+        timings["lvd"] = timings.get("lvd", 0.0) + time.perf_counter() - t
+        deadline.check("LVD")
+        t = time.perf_counter()
+        params = anny_fit.fit_correspondences(prediction[0], prediction[1], fo, deadline=deadline)
+        b = params.vertices(canonical=True)
+        score = judge(b)
+        timings["anny_fit"] = timings.get("anny_fit", 0.0) + time.perf_counter() - t
+        return prediction, (score, params, score if not partial else fit_score(b, target.points))
+
+    if "lvd_points" not in cache:  # LVD_POINTS: where clusters are kept apart, all points or the main surface alone
+        cache["lvd_points"] = "all"
+        if target.apart is not None:
+            both = {name: lvd_and_fit(0.0, pts) for name, pts in (("all", target.points), ("main surface", target.main_points))}
+            cache["lvd_points"] = min(both, key=lambda name: both[name][1][0])
+            predictions[0.0], explained[0.0] = both[cache["lvd_points"]]
+    lvd_points = target.points if cache["lvd_points"] == "all" else target.main_points
+
     def try_views(views):
         for deg in views:
             if deg in fits:
                 continue
             if deg not in predictions:
-                t = time.perf_counter()
-                predictions[deg] = lvd_view(model, target.points, tmpl, deg)
-                timings["lvd"] = timings.get("lvd", 0.0) + time.perf_counter() - t
-                deadline.check("LVD")
+                predictions[deg], explained[deg] = lvd_and_fit(deg, lvd_points)
             v, conf, _ = predictions[deg]
-            if deg not in explained:
-                t = time.perf_counter()
-                params = anny_fit.fit_correspondences(v, conf, fo, deadline=deadline)
-                b = params.vertices(canonical=True)
-                score = judge(b)
-                explained[deg] = (score, params, score if not partial else fit_score(b, target.points))
-                timings["anny_fit"] = timings.get("anny_fit", 0.0) + time.perf_counter() - t
             score, params, rough[deg] = explained[deg]
             fits[deg] = [score, params, v, conf, None]
 
@@ -622,6 +633,8 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
             "anny_fit_scores": {name(k): round(f[0], 5) for k, f in fits.items()},
             "anny_body_score": round(body_score, 5), "anny_phenotype": params.phenotype.round(4).tolist(),
             "limb_repairs": repairs, "scores_are": "view_score" if partial else "fit_score"}
+    if target.apart is not None:
+        info["lvd_points"] = cache["lvd_points"]
     result = {"template": start, "result": (verts, c, match), "history": history, "align": info, "landmarks": lm}
     score = judge(verts)
     info["hybrid_scores"] = {"anny": round(score, 5)}
@@ -657,10 +670,10 @@ def run_hand(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     hands, LVD's start on curled ones). Returns the dict of ``api._nicp_pipeline``.
     """
     from meshreg.api import _nicp_pipeline, fit_score, run_nicp
-    from meshreg.methods.lvd.infer import predict
+    from meshreg.methods.lvd.infer import predict_target
 
     t = time.perf_counter()
-    v, conf, lvd_info = predict(model, target.points, tmpl)
+    v, conf, lvd_info = predict_target(model, target, tmpl)
     timings["lvd"] = time.perf_counter() - t
     deadline.check("LVD")
     t = time.perf_counter()

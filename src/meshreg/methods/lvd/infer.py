@@ -84,3 +84,19 @@ def reference_prediction(model: LVD, count: int = 16, rest: np.ndarray | None = 
     with torch.no_grad():
         x, _, _ = model.descend(model.encoder(grid), model.rest_enc[:count], iters=5, tol=0.0)
     return x.numpy()
+
+
+def predict_target(model: LVD, target, template, **kwargs):
+    """:func:`predict` on a prepared target (:class:`meshreg.prepare.Target`); where it has clusters kept apart
+    from its main surface (``target.apart``: a body part seen apart, or an object beside the body), on all its
+    points and on the main surface alone, the prediction whose vertices explain all the points better
+    (``fit_score``) kept, its info's ``points`` naming which (measured on 2 hand views: the fingers seen apart
+    helped, 29.2 -> 16.5 mm; on a full scan a ball beside the body threw LVD off; BENCHMARKS "Session 38")."""
+    if target.apart is None:
+        return predict(model, target.points, template, **kwargs)
+    from meshreg.api import fit_score
+
+    tries = [(name, predict(model, pts, template, **kwargs)) for name, pts in (("all", target.points), ("main surface", target.main_points))]
+    name, best = min(tries, key=lambda t: fit_score(t[1][0], target.points))
+    best[2]["points"] = name
+    return best
