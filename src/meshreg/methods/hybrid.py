@@ -4,7 +4,12 @@
    (step 2) fits the scan poorly, again on the scan turned 180 degrees about the vertical
    (test-time augmentation: LVD's typical failure is a front/back or left/right confusion,
    which the turned view often does not share); and, when the refined body (step 3) still
-   explains the scan badly, on the scan turned 90 and 270 degrees.
+   explains the scan badly, on the scan turned 90 and 270 degrees. Where the scan has clusters kept apart
+   from its main surface (:attr:`meshreg.prepare.Target.apart`: a body part a single view shows apart, or an
+   object beside the body), the first view runs on all points and on the main surface alone, and the input
+   whose body (step 2) explains the scan better is LVD's for every view (``lvd_points`` in the report; measured:
+   a held-out arms-up view 47.6 mm without its hand's points, 6.4 with them; a full scan with a ball 60 cm
+   beside it 442.3 mm with the ball's points, 2.3 without; BENCHMARKS "Session 38").
 2. Each prediction is explained by Anny's pose and phenotype (:mod:`meshreg.anny_fit`,
    confidence-weighted, robust): a body model cannot follow LVD's local errors.
 3. The better-explaining body (``fit_score`` on the scan) is refined on the scan's surface
@@ -554,7 +559,7 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
         timings["anny_fit"] = timings.get("anny_fit", 0.0) + time.perf_counter() - t
         return prediction, (score, params, score if not partial else fit_score(b, target.points))
 
-    if "lvd_points" not in cache:  # LVD_POINTS: where clusters are kept apart, all points or the main surface alone
+    if "lvd_points" not in cache:  # step 1: where clusters are kept apart, all points or the main surface alone
         cache["lvd_points"] = "all"
         if target.apart is not None:
             both = {name: lvd_and_fit(0.0, pts) for name, pts in (("all", target.points), ("main surface", target.main_points))}

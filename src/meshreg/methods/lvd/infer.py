@@ -90,8 +90,8 @@ def predict_target(model: LVD, target, template, **kwargs):
     """:func:`predict` on a prepared target (:class:`meshreg.prepare.Target`); where it has clusters kept apart
     from its main surface (``target.apart``: a body part seen apart, or an object beside the body), on all its
     points and on the main surface alone, the prediction whose vertices explain all the points better
-    (``fit_score``) kept, its info's ``points`` naming which (measured on 2 hand views: the fingers seen apart
-    helped, 29.2 -> 16.5 mm; on a full scan a ball beside the body threw LVD off; BENCHMARKS "Session 38")."""
+    (``fit_score``) kept, its info's ``points`` naming which (measured on 2 hand views: the hand's points kept
+    apart helped, 29.2 -> 16.5 mm; on a full scan a ball beside the body threw LVD off; BENCHMARKS "Session 38")."""
     if target.apart is None:
         return predict(model, target.points, template, **kwargs)
     from meshreg.api import fit_score
