@@ -74,6 +74,11 @@ class Target:
         helps the fit, but an object beside the body, were it one, would throw LVD off; BENCHMARKS "Session 38")."""
         return self.points if self.apart is None else self.points[~self.apart]
 
+    def lvd_inputs(self) -> dict:
+        """The point sets LVD is tried on, by name: all the points, and where some are kept ``apart``, the main
+        surface alone too (:func:`meshreg.methods.lvd.infer.predict_target`, the hybrid's first view)."""
+        return {"all": self.points} if self.apart is None else {"all": self.points, "main surface": self.main_points}
+
 
 def target_from_points(points: np.ndarray, normals: np.ndarray) -> Target:
     """A target of points (N, 3) and unit normals (N, 3) already in the canonical frame (metres,

@@ -559,13 +559,14 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
         timings["anny_fit"] = timings.get("anny_fit", 0.0) + time.perf_counter() - t
         return prediction, (score, params, score if not partial else fit_score(b, target.points))
 
+    inputs = target.lvd_inputs()
     if "lvd_points" not in cache:  # step 1: where clusters are kept apart, all points or the main surface alone
         cache["lvd_points"] = "all"
-        if target.apart is not None:
-            both = {name: lvd_and_fit(0.0, pts) for name, pts in (("all", target.points), ("main surface", target.main_points))}
+        if len(inputs) > 1:
+            both = {name: lvd_and_fit(0.0, pts) for name, pts in inputs.items()}
             cache["lvd_points"] = min(both, key=lambda name: both[name][1][0])
             predictions[0.0], explained[0.0] = both[cache["lvd_points"]]
-    lvd_points = target.points if cache["lvd_points"] == "all" else target.main_points
+    lvd_points = inputs[cache["lvd_points"]]
 
     def try_views(views):
         for deg in views:

@@ -92,11 +92,12 @@ def predict_target(model: LVD, target, template, **kwargs):
     points and on the main surface alone, the prediction whose vertices explain all the points better
     (``fit_score``) kept, its info's ``points`` naming which (measured on 2 hand views: the hand's points kept
     apart helped, 29.2 -> 16.5 mm; on a full scan a ball beside the body threw LVD off; BENCHMARKS "Session 38")."""
-    if target.apart is None:
+    inputs = target.lvd_inputs()
+    if len(inputs) == 1:
         return predict(model, target.points, template, **kwargs)
     from meshreg.api import fit_score
 
-    tries = [(name, predict(model, pts, template, **kwargs)) for name, pts in (("all", target.points), ("main surface", target.main_points))]
+    tries = [(name, predict(model, pts, template, **kwargs)) for name, pts in inputs.items()]
     name, best = min(tries, key=lambda t: fit_score(t[1][0], target.points))
     best[2]["points"] = name
     return best
