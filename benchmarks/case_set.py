@@ -1,7 +1,7 @@
 """The hybrid on a fixed set of synthetic cases, V2V and seconds per case: the set used to judge a change
 to the hybrid (it is chaotic: a change is judged on many cases, not one).
 
-    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|depth|booth|sparse|scenes|fresh|unseen|meshes|poses|reversed|mixed] [--seeds A,B] [--json OUT]
+    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|depth|views|booth|sparse|scenes|fresh|unseen|meshes|poses|reversed|mixed] [--seeds A,B] [--json OUT]
 
 Cases are :mod:`lvd_eval`'s (3 mm noise, any facing, 40k points): ``full``: the 9 held-out full scans
 (rest, everyday, wide; seeds 5000+) and the wide scans of the dev seeds 6000-6400 (15); ``single``: the
@@ -22,6 +22,8 @@ structured poses (``poses.STANCES``: T-pose, sitting, squat, arms up, walking; s
 ``reversed``: scans whose normals point inward, ``meshes``' 6 remeshed scans (``mesh_detail`` 1) with their faces wound the
 other way and ``scenes``' 3 everyday point clouds plus 3 wide ones (seeds 7110-7112) with their normals negated, first run in session 29;
 ``mixed``: ``reversed``' 6 mesh scans with each face wound at random, first run in session 29 (``--as-is``: the control of both).
+``views``: 12 fresh orthographic single views (everyday poses, any facing, seeds 9400-9411), first run in session 39 (no
+rule was tuned on them before).
 """
 from __future__ import annotations
 
@@ -94,6 +96,9 @@ def case_list(which: str) -> list:
         out += [(f"reversed_mesh_w{w:g}", dataclasses.replace(mesh, wideness=w), s) for w in (0.35, 0.8) for s in (7300, 7301, 7302)]
         out += [(f"reversed_points_w{w:g}", dataclasses.replace(base, wideness=w), s) for w, s0 in ((0.35, 7100), (0.8, 7110))
                 for s in range(s0, s0 + 3)]
+    elif which == "views":  # first run in session 39: 12 fresh orthographic single views (everyday poses, any facing)
+        base = SynthOptions(kind="partial", n_points=40_000, wideness=0.35, noise_mm=3.0, yaw_deg=None)
+        out += [("view_partial", base, s) for s in range(9400, 9412)]
     else:
         raise SystemExit(f"unknown set {which}")
     return out

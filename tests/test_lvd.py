@@ -751,6 +751,43 @@ def test_arm_reset_on_a_single_view():
     assert err(fixed) < 0.2 * err(bent), (err(fixed), err(bent))
 
 
+def test_single_view_repair_flips_a_body_fitted_facing_backwards():
+    """On a single view seen from the front a body fitted facing the other way (its skeleton mirrored, as LVD's
+    front-to-back confusion leaves it; fresh 9406: 385.8 mm) is turned round by the single views' first stage,
+    judged by ``view_score`` with the single views' tie: the flip is kept, the score drops, the body comes near
+    the truth."""
+    from meshreg.prepare import target_from_points
+
+    from meshreg import anny_fit, body, geometry
+    from meshreg.anny_params import AnnyParams
+    from meshreg.api import view_score
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+    from meshreg.synth import visible_from
+
+    labels = body.bone_labels()
+    p = AnnyParams.neutral()  # one leg forward, one arm out: not left-right symmetric
+    p.pose[labels.index("upperleg01.L")] = [-0.7, 0.0, 0.0]
+    p.pose[labels.index("lowerleg01.L")] = [0.6, 0.0, 0.0]
+    p.pose[labels.index("upperarm01.R")] = [0.0, 0.6, 0.0]
+    truth = p.vertices(canonical=True)
+    faces = body.faces()
+    normals = geometry.vertex_normals(truth, faces)
+    seen = visible_from(truth, normals, -70.0)  # from the front and a little to the side (Anny faces -y)
+    scan = target_from_points(points=truth[seen], normals=normals[seen])
+    judge = lambda v: view_score(v, faces, scan.points, scan.normals)
+    opts = anny_fit.FitOptions(scan_rounds=4, scan_normal_match=True)
+    backwards = hybrid.limb_move(p, hybrid.FLIP, opts, Deadline())  # the wrong facing, on the true skeleton
+    backwards = anny_fit.refine_to_scan(backwards, scan.points, None, None, opts, normals=scan.normals)  # as the hybrid has it
+    s_back = judge(backwards.vertices(canonical=True))
+    assert hybrid.SINGLE_VIEW_STAGES[0] == (hybrid.FLIP,)
+    fixed, score, kept = hybrid.repair_limbs(backwards, s_back, scan, opts, Deadline(), stages=hybrid.SINGLE_VIEW_STAGES[:1],
+                                             passes=1, judge=judge, tie=hybrid.SINGLE_VIEW_TIE)
+    err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1).mean()
+    assert kept == [hybrid.FLIP] and score < 0.7 * s_back, (kept, score, s_back)
+    assert err(fixed) < 0.3 * err(backwards), (err(fixed), err(backwards), score, s_back)
+
+
 def test_single_view_tie_keeps_the_reset_farthest_toward_rest(monkeypatch):
     """``repair_limbs``'s ``tie`` (single views): among the resets quick-scored within ``1 + tie`` of the best of the body
     and the moves, the one

@@ -52,7 +52,9 @@
    ``REPAIR_SCORE`` the head stage runs after the swaps, alone (measured on 18 wide scans: 31.6 -> 7.3, 24.3 -> 9.4,
    25.2 -> 15.1 mm, where the fitted head was turned 37-39 degrees the wrong way; on everyday full
    scans 5.0 -> 3.0 and 6.4 -> 4.2 mm; 3-5 s more). Not on single views, where ``fit_score`` cannot see
-   the unseen side (measured: a leg swap chosen there went 24.5 -> 179.6 mm); there the first move is the neck and
+   the unseen side (measured: a leg swap chosen there went 24.5 -> 179.6 mm); there (``SINGLE_VIEW_STAGES``) the first
+   move is the facing flipped (``FLIP``, judged by ``view_score``: a body fitted facing the other way explains the seen
+   side worse; fresh single view 9406 385.8 -> 8.2 mm, BENCHMARKS "Session 39"), then the neck and
    head put back at rest (``HEAD_RESET``): LVD is weakest on views from behind, and the fitted
    head turns 30-60 degrees with its errors (measured on 24 single views: 15 better, by up to
    57 mm, one 2.6 mm worse, mean 42.4 -> 35.8 mm; ``limb_repairs`` in the report names it), then a
@@ -179,6 +181,9 @@ REACH_CHAIN = {REACHES[0]: ("upperarm01.L", "wrist.L"), REACHES[1]: ("upperarm01
 REACH_MIN_SHARE = 0.01  # a reach move runs only where at least this share of the scan's points is unexplained within the limb's reach
 REACH_MARGIN = 0.1  # metres beyond the limb's length (a hand or foot) that count as within its reach
 STAGES = ((FLIP, UPPER_FLIP), SWAPS, RESETS, REACHES, HEAD_STAGE)
+# the single views' repair: the facing flipped (a body fitted facing the other way: fresh single view 9406 385.8 -> 8.2 mm,
+# BENCHMARKS "Session 39"), the head at rest, the forearms and arms at rest, the reaches
+SINGLE_VIEW_STAGES = ((FLIP,), (HEAD_RESET,), SINGLE_VIEW_RESETS, REACHES)
 HEAD_BONES = ("neck01", "neck02", "neck03", "head")
 RESET_TOP = {"lower leg.L at rest": "lowerleg01.L", "lower leg.R at rest": "lowerleg01.R", "forearm.L at rest": "lowerarm01.L",
              "forearm.R at rest": "lowerarm01.R", "arm.L at rest": "upperarm01.L", "arm.R at rest": "upperarm01.R",
@@ -613,7 +618,7 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
             params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, judge=judge, slack=REPAIR_SLACK,
                                                        min_gain=REPAIR_MIN_GAIN)
         elif partial:
-            params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, ((HEAD_RESET,), SINGLE_VIEW_RESETS, REACHES), 1, judge,
+            params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, SINGLE_VIEW_STAGES, 1, judge,
                                                        tie=SINGLE_VIEW_TIE)
         else:
             params, body_score, repairs = check_swaps(params, body_score, target, fo, deadline, judge, head)
