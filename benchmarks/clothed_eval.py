@@ -20,12 +20,13 @@ import time
 import numpy as np
 from scipy.spatial import cKDTree
 
-from meshreg import api, geometry
+from meshreg import api, geometry, synth
 from meshreg.garments import TYPES, make_garment
 from meshreg.scan import Scan
 
 COVER_M = 0.02  # a body vertex within this of a garment vertex's body point lies under the garment
 SEEDS = (9300, 9301, 9302)
+MIN_COS = 0.2  # a camera sees the surface within 78 degrees of face-on
 
 
 def clothed_case(kind: str, seed: int, n_points: int = 40_000, noise_mm: float = 3.0, wideness: float = 0.35, naked: bool = False):
@@ -43,7 +44,6 @@ def clothed_case(kind: str, seed: int, n_points: int = 40_000, noise_mm: float =
     covered = d < COVER_M
     surface = bv.copy()
     surface[covered] = gv[near[covered]]
-    hidden = np.zeros(len(bv), bool)
     # what the booth sees of body + garment: points on both, the front-most facing each camera
     allv, allf = (bv, bf) if naked else (np.vstack([bv, gv]), np.vstack([bf, gf + len(bv)]))
     pts, fid, _ = geometry.sample_surface(allv, allf, n_points * 3, rng)  # by area, on the body and the garment
@@ -54,12 +54,9 @@ def clothed_case(kind: str, seed: int, n_points: int = 40_000, noise_mm: float =
     nrm[np.flatnonzero(on_g)[flip]] *= -1.0
     keep = np.zeros(len(pts), bool)
     first = rng.uniform(0, 45)
-    z = np.array([0.0, 0.0, 1.0])
-    for k in range(8):
-        a = np.deg2rad(first + 45 * k)
-        view, right = np.array([np.cos(a), np.sin(a), 0.0]), np.array([-np.sin(a), np.cos(a), 0.0])
-        keep |= geometry.visible_from(pts, nrm, view, right, z, 0.008, 0.2)
-    keep |= geometry.visible_from(pts, nrm, z, np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), 0.008, 0.2)
+    for k in range(8):  # the booth's horizontal cameras, as synth's, and one looking down
+        keep |= synth.visible_from(pts, nrm, first + 45 * k, min_cos=MIN_COS)
+    keep |= geometry.visible_from(pts, nrm, np.array([0.0, 0, 1]), np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), 0.008, MIN_COS)
     # body vertices whose own samples the garment hides everywhere: under it (between the dress's legs too)
     seen_body = np.zeros(len(bv), bool)
     _, vnear = cKDTree(bv).query(pts[keep & ~on_g])
