@@ -1,7 +1,7 @@
 """The hybrid on a fixed set of synthetic cases, V2V and seconds per case: the set used to judge a change
 to the hybrid (it is chaotic: a change is judged on many cases, not one).
 
-    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|depth|views|booth|sparse|scenes|fresh|unseen|meshes|poses|reversed|mixed] [--seeds A,B] [--json OUT]
+    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|depth|views|stances|booth|sparse|scenes|fresh|unseen|meshes|poses|reversed|mixed] [--seeds A,B] [--json OUT]
 
 Cases are :mod:`lvd_eval`'s (3 mm noise, any facing, 40k points): ``full``: the 9 held-out full scans
 (rest, everyday, wide; seeds 5000+) and the wide scans of the dev seeds 6000-6400 (15); ``single``: the
@@ -23,7 +23,9 @@ structured poses (``poses.STANCES``: T-pose, sitting, squat, arms up, walking; s
 other way and ``scenes``' 3 everyday point clouds plus 3 wide ones (seeds 7110-7112) with their normals negated, first run in session 29;
 ``mixed``: ``reversed``' 6 mesh scans with each face wound at random, first run in session 29 (``--as-is``: the control of both).
 ``views``: 12 fresh orthographic single views (everyday poses, any facing, seeds 9400-9411), first run in session 39 (no
-rule was tuned on them before).
+rule was tuned on them before). ``stances``: 16 full scans (40k points, 3 mm noise, any facing) of 8 more structured
+poses (``poses.AIMED_STANCES``: arms crossed, hands on hips, hands behind the head, kneeling, a lunge, bending forward, a
+knee raised, an arm reaching up; seeds 10000-10001), first run in session 40.
 """
 from __future__ import annotations
 
@@ -36,7 +38,7 @@ import numpy as np
 
 from lvd_eval import CASES
 from meshreg import metrics
-from meshreg.poses import STANCES
+from meshreg.poses import AIMED_STANCES, FIRST_STANCES
 from meshreg.prepare import UNIT_SCALE
 from meshreg.synth import SynthOptions, body_case
 
@@ -86,7 +88,7 @@ def case_list(which: str) -> list:
                 for d in (1, 3) for w in (0.35, 0.8) for s in (7300, 7301, 7302)]
     elif which == "poses":  # first run in session 27: structured poses (poses.STANCES), not the sampler's
         base = SynthOptions(kind="points", n_points=40_000, noise_mm=3.0, yaw_deg=None)
-        out += [(f"stance_{st}", dataclasses.replace(base, stance=st), s) for st in STANCES for s in (9500, 9501, 9502)]
+        out += [(f"stance_{st}", dataclasses.replace(base, stance=st), s) for st in FIRST_STANCES for s in (9500, 9501, 9502)]
     elif which == "mixed":  # first run in session 29: each face wound at random (mixed_*: see inward())
         mesh = SynthOptions(kind="mesh", noise_mm=3.0, yaw_deg=None)
         out += [(f"mixed_mesh_w{w:g}", dataclasses.replace(mesh, wideness=w), s) for w in (0.35, 0.8) for s in (7300, 7301, 7302)]
@@ -96,6 +98,9 @@ def case_list(which: str) -> list:
         out += [(f"reversed_mesh_w{w:g}", dataclasses.replace(mesh, wideness=w), s) for w in (0.35, 0.8) for s in (7300, 7301, 7302)]
         out += [(f"reversed_points_w{w:g}", dataclasses.replace(base, wideness=w), s) for w, s0 in ((0.35, 7100), (0.8, 7110))
                 for s in range(s0, s0 + 3)]
+    elif which == "stances":  # first run in session 40: 16 full scans of 8 more stances (poses.AIMED_STANCES)
+        base = SynthOptions(kind="points", n_points=40_000, noise_mm=3.0, yaw_deg=None)
+        out += [(f"stance_{st}", dataclasses.replace(base, stance=st), s) for st in AIMED_STANCES for s in (10000, 10001)]
     elif which == "views":  # first run in session 39: 12 fresh orthographic single views (everyday poses, any facing)
         base = SynthOptions(kind="partial", n_points=40_000, wideness=0.35, noise_mm=3.0, yaw_deg=None)
         out += [("view_partial", base, s) for s in range(9400, 9412)]

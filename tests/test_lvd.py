@@ -467,6 +467,36 @@ def test_reset_stage_puts_back_a_hand_bent_onto_the_body():
     assert err(fixed) < 0.01 and score < s_wrong, (err(fixed), err(wrong), score, s_wrong)
 
 
+def test_exchange_stage_unfolds_an_arm_fitted_as_its_mirror_v():
+    """A body whose right hand rests on its hip, the elbow out (held-out hands on hips 10001), fitted with the arm as its
+    mirror "V" (the elbow down at the hip, the hand out where the truth's elbow is: the right hand 320 mm off there) is
+    repaired by the exchange stage: the refinement alone keeps the wrong V (the arm 322 mm off), the elbow and hand
+    exchanged then refined bring it within 50 mm."""
+    from meshreg import anny_fit, body, poses
+    from meshreg.anny_params import AnnyParams
+    from meshreg.api import fit_score
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+
+    opts = anny_fit.FitOptions(iters=(10, 20, 30), scan_rounds=6)
+    labels = body.bone_labels()
+    truth_p = AnnyParams.neutral()
+    for bone, rv in poses.stance_angles("hands_on_hips", truth_p.phenotype).items():
+        if bone.endswith(".R"):
+            truth_p.pose[labels.index(bone)] = rv
+    truth = truth_p.vertices(canonical=True)
+    scan = _vertex_scan(truth)
+    wrong = hybrid.exchange_move(truth_p, "arm.R elbow and hand exchanged", opts, Deadline())  # the mirror V
+    wrong = anny_fit.refine_to_scan(wrong, scan.points, None, None, opts, Deadline(), scan.normals)
+    arm = np.isin(body.vertex_sided_parts(), [body.SIDED_PART_NAMES.index(n) for n in ("right arm", "right hand")])
+    err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1)[arm].mean()
+    s_wrong = fit_score(wrong.vertices(canonical=True), scan.points)
+    fixed, score, kept = hybrid.repair_limbs(wrong, s_wrong, scan, opts, Deadline(), (hybrid.EXCHANGES,), 1)
+    assert err(wrong) > 0.08 and kept == ["arm.R elbow and hand exchanged"], (err(wrong), kept)
+    # what is left is the arm's twist about its own axis, which the surface of a bent arm hardly shows (34 mm here)
+    assert err(fixed) < 0.05 and err(fixed) < 0.15 * err(wrong) and score < s_wrong, (err(fixed), err(wrong), score, s_wrong)
+
+
 def test_refinement_stopped_early_is_the_shorter_refinement():
     """``refine_to_scan``'s ``stop``, asked after each round, ends the refinement there: stopped after
     its second round it is exactly the 2-round refinement (the repair drops its hopeless moves so,

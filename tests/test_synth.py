@@ -19,7 +19,7 @@ def test_stances_are_within_limits_and_what_they_say(anny):
     from meshreg import body
 
     ph = np.full(6, 0.5)
-    for name in poses.STANCES:
+    for name in poses.FIRST_STANCES:  # the aimed stances go past the sampler's limits on purpose
         assert poses.within_limits(poses.stance_angles(name, ph)), name
     labels = body.bone_labels()
     with pytest.raises(ValueError):
@@ -45,6 +45,39 @@ def test_stances_are_within_limits_and_what_they_say(anny):
     assert abs(j[labels.index("lowerleg01.L")][2] - j[labels.index("upperleg01.L")][2]) < 0.05
     j = heads("arms_up")
     assert j[labels.index("wrist.L")][2] > j[labels.index("head")][2]
+
+
+def test_aimed_stances_point_their_bones_where_they_say(anny):
+    """Each bone of an aimed stance points along its direction (the right side mirrored) on any phenotype, and
+    the poses are what they say: arms crossed brings each wrist across to the body's middle, kneeling puts the knees
+    near the feet's height."""
+    import torch
+
+    from meshreg import body
+
+    m, labels = body.anny_model(), body.bone_labels()
+    ph = np.array([0.2, 0.9, 0.4, 0.7, 0.1, 0.6])
+
+    def heads(name):
+        pose = poses.angles_to_pose(poses.stance_angles(name, ph), labels)
+        with torch.no_grad(), body._quiet():
+            out = m(pose_parameters=pose.to(m.dtype), phenotype_kwargs=torch.as_tensor(ph)[None])
+        return out["bone_poses"][0, :, :3, 3].numpy()
+
+    for name, aims in poses.AIMED_STANCES.items():
+        h = heads(name)
+        for side, sign in (("L", 1.0), ("R", -1.0)):
+            for bone, direction in (poses.ONE_SIDED[name] if side == "R" and name in poses.ONE_SIDED else aims).items():
+                full, end = (bone, poses.AIM_END[bone]) if bone.startswith("spine") else (f"{bone}.{side}", f"{poses.AIM_END[bone]}.{side}")
+                got = h[labels.index(end)] - h[labels.index(full)]
+                want = np.asarray(direction) * [sign, 1, 1]
+                cos = got @ want / np.linalg.norm(got) / np.linalg.norm(want)
+                assert cos > np.cos(np.deg2rad(1.0)), (name, full, np.degrees(np.arccos(min(cos, 1.0))))
+    h = heads("arms_crossed")  # +x is the body's left
+    x = lambda b: h[labels.index(b)][0]
+    assert x("wrist.L") < min(x("lowerarm01.L") - 0.1, 0.05) and x("wrist.R") > max(x("lowerarm01.R") + 0.1, -0.05)
+    h = heads("kneeling")
+    assert abs(h[labels.index("lowerleg01.L")][2] - h[labels.index("foot.L")][2]) < 0.1
 
 
 def test_body_case_gt_lies_on_scan(anny):

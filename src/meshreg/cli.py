@@ -120,7 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--family", default="body", choices=["body", "ellipsoid", "metaballs"])
     s.add_argument("--kind", default="points", choices=["points", "mesh", "partial", "booth"])
     s.add_argument("--pose", default="rest",
-                   help="rest, everyday, wide, a wideness in [0, 1], or a stance: tpose, sitting, squat, arms_up, walking")
+                   help="rest, everyday, wide, a wideness in [0, 1], or a stance: tpose, sitting, squat, arms_up, walking, "
+                        "arms_crossed, hands_on_hips, hands_behind_head, kneeling, lunge, bending, knee_up, reach_up")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--points", type=int, default=60_000)
     s.add_argument("--noise-mm", type=float, default=2.0)

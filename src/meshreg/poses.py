@@ -54,6 +54,24 @@ def sample_pose_angles(rng: np.random.Generator, wideness: float = 0.5) -> dict:
 
 
 STANCES = ("tpose", "sitting", "squat", "arms_up", "walking")  # structured poses (not the sampler's), for held-out scans
+FIRST_STANCES = STANCES  # those of session 27's held-out sets
+# Stances whose limbs are aimed at directions in the body's frame (+x left, -y forward, +z up), the left side given,
+# the right side mirrored in x: {bone: direction (3,) its bone (head to its child's head) points along}. The bones of a
+# chain are listed parent first; a bone not listed keeps its rest direction relative to its parent.
+AIMED_STANCES = {
+    "arms_crossed": {"upperarm01": (0.12, -0.45, -1.0), "lowerarm01": (-1.0, -0.45, 0.12)},  # forearms across the chest
+    "hands_on_hips": {"upperarm01": (1.0, 0.35, -0.75), "lowerarm01": (-0.75, -0.25, -0.9)},
+    "hands_behind_head": {"upperarm01": (1.0, 0.15, 0.65), "lowerarm01": (-0.8, 0.6, 0.3)},
+    "kneeling": {"upperleg01": (0.0, 0.0, -1.0), "lowerleg01": (0.0, 1.0, -0.05)},  # upright on the knees
+    "lunge": {"upperleg01": (0.05, -0.8, -0.6), "lowerleg01": (0.0, 0.1, -1.0)},  # left leg; the right trails: see stance_angles
+    "bending": {"spine04": (0.0, -0.5, 1.0), "spine03": (0.0, -0.9, 1.0), "spine02": (0.0, -1.0, 0.8), "spine01": (0.0, -1.0, 0.6),
+                "upperarm01": (0.05, -0.25, -1.0), "lowerarm01": (0.0, -0.25, -1.0)},
+    "knee_up": {"upperleg01": (0.05, -1.0, -0.1), "lowerleg01": (0.0, 0.1, -1.0)},  # left knee raised, standing on the right
+    "reach_up": {"upperarm01": (0.15, -0.1, 1.0), "lowerarm01": (0.1, -0.1, 1.0)},  # the left arm straight up
+}
+ONE_SIDED = {"lunge": {"upperleg01": (0.05, 0.5, -0.9), "lowerleg01": (0.0, 0.85, -0.6)},  # the right side's own aims
+             "knee_up": {}, "reach_up": {}}
+STANCES = STANCES + tuple(AIMED_STANCES)
 
 
 def stance_angles(name: str, phenotype=None) -> dict:
@@ -61,9 +79,11 @@ def stance_angles(name: str, phenotype=None) -> dict:
     phenotype's (6,) rest skeleton), ``sitting`` (hips and knees at 90 degrees, forearms raised 60),
     ``squat`` (knees at 120 degrees, thighs apart, arms forward, the back bent), ``arms_up`` (both arms
     raised sideways 100 degrees above Anny's rest, elbows bent 30) or ``walking`` (a stride, the arms
-    swinging against the legs)."""
+    swinging against the legs), or one of :data:`AIMED_STANCES` (:func:`aimed_angles`; first used in session 40)."""
     if name not in STANCES:
         raise ValueError(f"unknown stance '{name}'; choose one of {', '.join(STANCES)}")
+    if name in AIMED_STANCES:
+        return aimed_angles(name, phenotype)
     if name == "tpose":
         from meshreg import body
         from meshreg.anny_params import named_pose
@@ -82,6 +102,54 @@ def stance_angles(name: str, phenotype=None) -> dict:
                         f"upperarm01.{side}": [d(25 if front else -30), 0, 0], f"lowerarm01.{side}": [d(-20 if front else -40), 0, 0]},
         }[name])
     return {b: np.array(v, np.float64) for b, v in out.items()}
+
+
+AIM_END = {"upperarm01": "lowerarm01", "lowerarm01": "wrist", "upperleg01": "lowerleg01", "lowerleg01": "foot",
+           "spine04": "spine03", "spine03": "spine02", "spine02": "spine01", "spine01": "neck01"}  # a bone's direction: its head to this bone's
+
+
+def _minimal_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(3, 3) the smallest rotation taking direction a (3,) to direction b (3,)."""
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    v, c = np.cross(a, b), float(a @ b)
+    if c < -1 + 1e-9:  # opposite: half a turn about any axis normal to a
+        axis = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
+        axis /= np.linalg.norm(axis)
+        return 2 * np.outer(axis, axis) - np.eye(3)
+    k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + k + k @ k / (1 + c)
+
+
+def aimed_angles(name: str, phenotype=None) -> dict:
+    """{bone: (3,) radians} of an :data:`AIMED_STANCES` stance on this phenotype's (6,) rest skeleton: each listed
+    bone turned by the smallest rotation that points it along its direction, its parent's turn kept (no twist added)."""
+    from meshreg import body
+    from meshreg.rotations import rotmat_to_rotvec
+
+    m = body.anny_model()
+    ph = np.full(len(m.phenotype_labels), 0.5) if phenotype is None else np.asarray(phenotype, np.float64)
+    with torch.no_grad(), body._quiet():
+        out = m(pose_parameters=body.identity_pose(1), phenotype_kwargs=torch.as_tensor(ph)[None])
+    heads, labels, parents = out["bone_poses"][0, :, :3, 3].numpy(), m.bone_labels, m.bone_parents
+    angles = {}
+    turned = {}  # bone index -> its turn in the body's frame (3, 3)
+    for side, sign in (("L", 1.0), ("R", -1.0)):
+        aims = AIMED_STANCES[name] if side == "L" or name not in ONE_SIDED else ONE_SIDED[name]
+        for bone, direction in aims.items():
+            full = bone if bone.startswith("spine") else f"{bone}.{side}"
+            if full in angles:  # a bone of the middle (the spine): aimed once
+                continue
+            i = labels.index(full)
+            end = AIM_END[bone] if bone.startswith("spine") else f"{AIM_END[bone]}.{side}"
+            p = int(parents[i])
+            while p > 0 and p not in turned:  # the nearest turned ancestor
+                p = int(parents[p])
+            up = turned.get(p, np.eye(3))
+            rest_dir = up @ (heads[labels.index(end)] - heads[i])
+            target = np.asarray(direction, np.float64) * np.array([sign, 1.0, 1.0])
+            turned[i] = _minimal_rotation(rest_dir, target) @ up
+            angles[full] = rotmat_to_rotvec(torch.as_tensor(up.T @ turned[i])).numpy()
+    return angles
 
 
 def angles_to_pose(angles: dict, bone_labels: list[str], dtype=torch.float64) -> torch.Tensor:

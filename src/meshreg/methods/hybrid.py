@@ -43,7 +43,8 @@
    swapped left for right (crossed limbs), then a lower leg, forearm, whole
    arm or hand put back at rest (a knee or elbow bent the wrong way; an arm fitted far from its place: measured on
    fresh wide 8002, 109.2 -> 7.9 mm, BENCHMARKS "Session 20"; a hand bent at the wrist onto the body or a leg: held-out
-   9909, 16.8 -> 2.2 mm, "Session 37"), then a whole arm or leg pointed at the scan's
+   9909, 16.8 -> 2.2 mm, "Session 37"), then an arm's elbow and hand exchanged (``EXCHANGES``: a bent arm fitted as its
+   mirror "V", the elbow where the truth's hand is; held-out hands on hips, "Session 40"), then a whole arm or leg pointed at the scan's
    points the body leaves unexplained within its reach (``REACHES``: a limb fitted far from its points, held
    there by the points it lies on; unseen wide 8203, BENCHMARKS "Session 32"), then the neck and head turned the other way
    (``HEAD_MIRROR``) or put back at rest (``HEAD_STAGE``), again while a pass keeps a move; a move
@@ -180,7 +181,13 @@ REACH_CHAIN = {REACHES[0]: ("upperarm01.L", "wrist.L"), REACHES[1]: ("upperarm01
                REACHES[2]: ("upperleg01.L", "foot.L"), REACHES[3]: ("upperleg01.R", "foot.R")}  # move -> (top bone, end bone)
 REACH_MIN_SHARE = 0.01  # a reach move runs only where at least this share of the scan's points is unexplained within the limb's reach
 REACH_MARGIN = 0.1  # metres beyond the limb's length (a hand or foot) that count as within its reach
-STAGES = ((FLIP, UPPER_FLIP), SWAPS, RESETS, REACHES, HEAD_STAGE)
+# the repair's fourth stage: an arm's elbow and hand exchanged (a bent arm fitted as its mirror "V": the upper arm down along the
+# body where the truth's forearm comes back to it, the forearm out where the truth's upper arm goes; held-out hands on hips
+# 10001, its right hand 320 mm off, BENCHMARKS "Session 40")
+EXCHANGES = ("arm.L elbow and hand exchanged", "arm.R elbow and hand exchanged")
+EXCHANGE_CHAIN = {EXCHANGES[0]: ("upperarm01.L", "lowerarm01.L", "wrist.L"),
+                  EXCHANGES[1]: ("upperarm01.R", "lowerarm01.R", "wrist.R")}  # move -> (top, middle, end bone)
+STAGES = ((FLIP, UPPER_FLIP), SWAPS, RESETS, EXCHANGES, REACHES, HEAD_STAGE)
 # the single views' repair: the facing flipped (a body fitted facing the other way: fresh single view 9406 385.8 -> 8.2 mm,
 # BENCHMARKS "Session 39"), the head at rest, the forearms and arms at rest, the reaches
 SINGLE_VIEW_STAGES = ((FLIP,), (HEAD_RESET,), SINGLE_VIEW_RESETS, REACHES)
@@ -231,6 +238,8 @@ def limb_move(params, name: str, opts, deadline, points: np.ndarray | None = Non
 
     if name in REACHES:
         return reach_move(params, name, points, opts, deadline)
+    if name in EXCHANGES:
+        return exchange_move(params, name, opts, deadline)
     if name == FLIP:
         target = params.joints(canonical=True)[body.mirror_bones()]
         return anny_fit.fit_joints(facing_turned(params), target, opts, deadline=deadline)
@@ -276,9 +285,7 @@ def reach_move(params, name: str, points: np.ndarray, opts, deadline):
 
     labels, parents = list(anny_data().bone_labels), anny_data().bone_parents
     top, end = (labels.index(b) for b in REACH_CHAIN[name])
-    chain = [end]  # the bones from the end up to the top
-    while chain[-1] != top:
-        chain.append(int(parents[chain[-1]]))
+    chain = _chain(parents, top, end)  # the bones from the end up to the top
     start = dataclasses.replace(params, pose=params.pose.copy())
     start.pose[descendants(labels[top])] = 0.0
     rest = start.joints(canonical=True)  # the limb straight, at rest, on the fitted body
@@ -293,6 +300,42 @@ def reach_move(params, name: str, points: np.ndarray, opts, deadline):
     target = rest.copy()
     for b in chain:
         target[b] = rest[top] + way * np.linalg.norm(rest[b] - rest[top])
+    below = descendants(labels[end])[1:]
+    target[below] = rest[below] - rest[end] + target[end]
+    return anny_fit.fit_joints(start, target, opts, deadline=deadline)
+
+
+def _chain(parents, top: int, end: int) -> list:
+    """Bone indices from ``end`` up to ``top`` (both included) in Anny's tree."""
+    chain = [end]
+    while chain[-1] != top:
+        chain.append(int(parents[chain[-1]]))
+    return chain
+
+
+def exchange_move(params, name: str, opts, deadline):
+    """The arm of ``name`` (``EXCHANGE_CHAIN``: its shoulder, elbow and wrist bones) with its elbow and hand exchanged: started
+    at rest, the upper arm pointed from the shoulder at the fitted wrist and the forearm from there back at the fitted elbow
+    (each bone at its rest distance along its line, the hand carried with the wrist), then the body fitted to that skeleton
+    (:func:`meshreg.anny_fit.fit_joints`). Where the fit laid a bent arm as its mirror "V" (the elbow where the truth's hand
+    is and the hand where its elbow is), the two shapes cover nearly the same points and no refinement crosses between
+    them."""
+    from meshreg import anny_fit
+    from meshreg.anny_data import anny_data
+
+    labels, parents = list(anny_data().bone_labels), anny_data().bone_parents
+    top, mid, end = (labels.index(b) for b in EXCHANGE_CHAIN[name])
+    fitted = params.joints(canonical=True)
+    start = dataclasses.replace(params, pose=params.pose.copy())
+    start.pose[descendants(labels[top])] = 0.0
+    rest = start.joints(canonical=True)
+    target = rest.copy()
+    for a, b, aim in ((top, mid, fitted[end]), (mid, end, fitted[mid])):  # the upper arm, then the forearm
+        origin = target[a]
+        way = aim - origin
+        way /= max(np.linalg.norm(way), 1e-9)
+        for j in _chain(parents, a, b)[:-1]:  # a's bones down to b, b included
+            target[j] = origin + way * np.linalg.norm(rest[j] - rest[a])
     below = descendants(labels[end])[1:]
     target[below] = rest[below] - rest[end] + target[end]
     return anny_fit.fit_joints(start, target, opts, deadline=deadline)
