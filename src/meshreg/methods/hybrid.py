@@ -173,7 +173,7 @@ SINGLE_VIEW_RESETS = tuple(m for m in RESETS if m.startswith(("forearm.", "arm."
 HEAD_RESET = "head at rest"  # the single views' first move: the neck and head (and the eyes) at rest
 HEAD_MIRROR = "head turned the other way"  # the neck and head's turn and tilt mirrored left for right
 HEAD_STAGE = (HEAD_MIRROR, HEAD_RESET)  # the full scans' last stage, and their only one from HEAD_REPAIR_SCORE up to REPAIR_SCORE
-# the repair's fourth stage: a whole arm or leg pointed straight at the scan's points that the body leaves unexplained within
+# the repair's fifth stage: a whole arm or leg pointed straight at the scan's points that the body leaves unexplained within
 # its reach (a limb fitted far from its points, which no reset puts back: unseen wide 8203, BENCHMARKS "Session 32")
 REACHES = ("arm.L to the unexplained points", "arm.R to the unexplained points", "leg.L to the unexplained points",
            "leg.R to the unexplained points")
