@@ -187,6 +187,7 @@ REACH_MARGIN = 0.1  # metres beyond the limb's length (a hand or foot) that coun
 EXCHANGES = ("arm.L elbow and hand exchanged", "arm.R elbow and hand exchanged")
 EXCHANGE_CHAIN = {EXCHANGES[0]: ("upperarm01.L", "lowerarm01.L", "wrist.L"),
                   EXCHANGES[1]: ("upperarm01.R", "lowerarm01.R", "wrist.R")}  # move -> (top, middle, end bone)
+EXCHANGE_MIN_BEND_DEG = 60.0  # ... tried only on an arm the fit bends at least this far (a straight arm exchanged is itself)
 STAGES = ((FLIP, UPPER_FLIP), SWAPS, RESETS, EXCHANGES, REACHES, HEAD_STAGE)
 # the single views' repair: the facing flipped (a body fitted facing the other way: fresh single view 9406 385.8 -> 8.2 mm,
 # BENCHMARKS "Session 39"), the head at rest, the forearms and arms at rest, the reaches
@@ -319,13 +320,18 @@ def exchange_move(params, name: str, opts, deadline):
     (each bone at its rest distance along its line, the hand carried with the wrist), then the body fitted to that skeleton
     (:func:`meshreg.anny_fit.fit_joints`). Where the fit laid a bent arm as its mirror "V" (the elbow where the truth's hand
     is and the hand where its elbow is), the two shapes cover nearly the same points and no refinement crosses between
-    them."""
+    them. None where the fitted arm is bent less than ``EXCHANGE_MIN_BEND_DEG`` (the fitted mirror V of held-out hands on
+    hips 10001 bent 113 degrees; a wide pose's repair, 27.3 s, took 34.7 with the move tried on every arm)."""
     from meshreg import anny_fit
     from meshreg.anny_data import anny_data
 
     labels, parents = list(anny_data().bone_labels), anny_data().bone_parents
     top, mid, end = (labels.index(b) for b in EXCHANGE_CHAIN[name])
     fitted = params.joints(canonical=True)
+    upper, fore = fitted[mid] - fitted[top], fitted[end] - fitted[mid]
+    cos = upper @ fore / max(np.linalg.norm(upper) * np.linalg.norm(fore), 1e-12)
+    if np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) < EXCHANGE_MIN_BEND_DEG:
+        return None
     start = dataclasses.replace(params, pose=params.pose.copy())
     start.pose[descendants(labels[top])] = 0.0
     rest = start.joints(canonical=True)
