@@ -176,6 +176,7 @@ BAD = {
     "nan_ascii.ply": "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\nnan 1 2\n1 1 1\n",
     "words_ascii.ply": "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\na b c\n",
     "truncated_ascii.ply": "ply\nformat ascii 1.0\nelement vertex 100\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 1 1\n",
+    "short_row_ascii.ply": "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 1 1\n1 1\n",
     "badfaces.obj": "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n",
     "wrongshape.npy": None,
 }
@@ -198,6 +199,8 @@ def test_bad_inputs_raise_one_line(tmp_path, name):
 
         make_frame(s)
     assert "\n" not in str(err.value)
+    if name in ("short_row_ascii.ply", "truncated_ascii.ply"):  # says what is wrong, not numpy's words
+        assert "header promises" in str(err.value), str(err.value)
     if before is not None:
         assert p.read_bytes() == before
 

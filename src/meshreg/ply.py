@@ -110,6 +110,8 @@ def _read_ascii(body: bytes, elements, fields) -> tuple | None:
     n_v, n_f = elements[0][1], elements[1][1] if len(elements) == 2 else 0
     tokens = body.split()
     k = n_v * len(fields)
+    if len(elements) == 1 and len(tokens) != k:  # a cloud: truncated, a short row or extra data
+        raise ValueError(f"{len(tokens)} values where its header promises {k} ({n_v} vertices of {len(fields)}): truncated or malformed")
     if len(tokens) != k + 4 * n_f:  # truncated, extra data, or polygons other than triangles
         return None
     try:
