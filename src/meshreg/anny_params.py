@@ -194,10 +194,7 @@ def named_pose(name: str, phenotype=None) -> np.ndarray:
         return pose
     if name != "tpose":
         raise MeshregError(f"unknown pose '{name}'; choose one of {', '.join(NAMED_POSES)} or a parameter file")
-    ph = np.full(len(m.phenotype_labels), 0.5) if phenotype is None else np.asarray(phenotype, np.float64)
-    with torch.no_grad(), body._quiet():
-        out = m(pose_parameters=body.identity_pose(1), phenotype_kwargs=torch.as_tensor(ph)[None])
-    heads = out["bone_poses"][0, :, :3, 3].numpy()
+    heads = body.rest_bone_heads(phenotype)
     for side, sign in ((".L", 1.0), (".R", -1.0)):
         a, b = m.bone_labels.index("upperarm01" + side), m.bone_labels.index("lowerarm01" + side)
         d = heads[b] - heads[a]

@@ -93,6 +93,15 @@ def pose_bodies(phenotypes: np.ndarray | None = None, poses: torch.Tensor | None
     return out["vertices"].numpy()
 
 
+def rest_bone_heads(phenotype=None) -> np.ndarray:
+    """(J, 3) Anny's bone heads in metres at rest for a phenotype (6,) in [0, 1] (default all 0.5), by Anny's own forward."""
+    m = anny_model()
+    ph = np.full(len(m.phenotype_labels), 0.5) if phenotype is None else np.asarray(phenotype, np.float64)
+    with torch.no_grad(), _quiet():
+        out = m(pose_parameters=identity_pose(1), phenotype_kwargs=torch.as_tensor(ph)[None])
+    return out["bone_poses"][0, :, :3, 3].numpy()
+
+
 @functools.lru_cache(maxsize=1)
 def rest_vertices() -> np.ndarray:
     """(V, 3) mean phenotype (all 0.5), rest pose (by :func:`meshreg.anny_params.rest_bodies`)."""

@@ -24,9 +24,7 @@ def curl_axes() -> dict:
 
     m = body.anny_model()
     labels = m.bone_labels
-    with torch.no_grad():
-        out = m(pose_parameters=body.identity_pose(1), phenotype_kwargs=torch.full((1, 6), 0.5, dtype=torch.float64))
-    heads = out["bone_poses"][0, :, :3, 3].numpy()
+    heads = body.rest_bone_heads()
     idx, _ = body.hand_subset("R")
     centre = body.rest_vertices()[idx].mean(axis=0)
     palm = np.array([heads[labels.index(f"metacarpal{k}.R")] for k in (1, 2, 3, 4)] + [heads[labels.index("wrist.R")]])

@@ -127,10 +127,7 @@ def aimed_angles(name: str, phenotype=None) -> dict:
     from meshreg.rotations import rotmat_to_rotvec
 
     m = body.anny_model()
-    ph = np.full(len(m.phenotype_labels), 0.5) if phenotype is None else np.asarray(phenotype, np.float64)
-    with torch.no_grad(), body._quiet():
-        out = m(pose_parameters=body.identity_pose(1), phenotype_kwargs=torch.as_tensor(ph)[None])
-    heads, labels, parents = out["bone_poses"][0, :, :3, 3].numpy(), m.bone_labels, m.bone_parents
+    heads, labels, parents = body.rest_bone_heads(phenotype), m.bone_labels, m.bone_parents
     angles = {}
     turned = {}  # bone index -> its turn in the body's frame (3, 3)
     for side, sign in (("L", 1.0), ("R", -1.0)):
