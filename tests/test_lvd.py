@@ -497,6 +497,37 @@ def test_exchange_stage_unfolds_an_arm_fitted_as_its_mirror_v():
     assert err(fixed) < 0.05 and err(fixed) < 0.15 * err(wrong) and score < s_wrong, (err(fixed), err(wrong), score, s_wrong)
 
 
+def test_a_body_leaving_a_limbs_worth_of_points_unexplained_gets_the_limb_stages():
+    """Held-out arms crossed 10100 (a mesh scan, ``heldout_combo.py --set stances``), refined: its right forearm lies folded
+    onto the face, the hand 184 mm off, yet the body explains the scan at 8.8 mm, under every repair threshold, and the
+    swap check's own moves keep nothing. It leaves 0.5% of the scan's points farther than 5 cm from it (the truth none),
+    so the swap check goes on to the limb stages, whose forearm at rest the refinement lays on its points."""
+    from pathlib import Path
+
+    from meshreg import anny_fit, body, prepare
+    from meshreg.anny_params import AnnyParams
+    from meshreg.api import fit_score
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+    from meshreg.synth import SynthOptions, body_case
+
+    case = body_case(10100, SynthOptions(kind="mesh", stance="arms_crossed", wideness=0.2, yaw_deg=None, noise_mm=3.0))
+    target = prepare.prepare_target(case.scan, prepare.frame_for("m", "z"), rng=np.random.default_rng(0))
+    state = np.load(Path(__file__).parent / "data" / "arms_crossed_10100_refined.npz")  # the hybrid's body entering the swap check
+    fitted = AnnyParams(state["phenotype"], state["pose"], state["rotation"], state["translation"])
+    opts = anny_fit.FitOptions(iters=hybrid.FIT_ITERS, **hybrid.FULL_SCAN_REFINEMENT)
+    judge = lambda v: fit_score(v, target.points)
+    arm = np.isin(body.vertex_sided_parts(), [body.SIDED_PART_NAMES.index(n) for n in ("right arm", "right hand")])
+    err = lambda params: np.linalg.norm(params.vertices(canonical=True) - case.gt, axis=1)[arm].mean()
+    share = lambda v: hybrid.unexplained_mask(v, target.points).mean()
+    score = judge(fitted.vertices(canonical=True))
+    assert score < hybrid.HEAD_REPAIR_SCORE and err(fitted) > 0.1, (score, err(fitted))
+    assert share(case.gt) < 0.1 * hybrid.UNEXPLAINED_REPAIR_SHARE and share(fitted.vertices(canonical=True)) > hybrid.UNEXPLAINED_REPAIR_SHARE
+    fixed, s, kept = hybrid.check_swaps(fitted, score, target, opts, Deadline(), judge, head=False)
+    assert kept == ["forearm.R at rest"] and s < score, (kept, s, score)
+    assert err(fixed) < 0.02 and share(fixed.vertices(canonical=True)) < 0.1 * hybrid.UNEXPLAINED_REPAIR_SHARE, err(fixed)
+
+
 def test_refinement_stopped_early_is_the_shorter_refinement():
     """``refine_to_scan``'s ``stop``, asked after each round, ends the refinement there: stopped after
     its second round it is exactly the 2-round refinement (the repair drops its hopeless moves so,
@@ -961,6 +992,8 @@ def test_swap_check_refines_a_nearly_as_good_swap_on_a_poor_body(monkeypatch):
     body and keeps it by ``REPAIR_MIN_GAIN`` (held-out 5020: swapped legs quick-scored 14.82 against the body's
     14.64 mm, refined fully 10.1 mm, then 1.4 mm V2V with a reset; without it 47.6 mm); a body under it keeps the
     strict ranking (a rest pose's mirrored legs rank near the body: no full refinement there)."""
+    import types
+
     from meshreg.anny_params import AnnyParams
     from meshreg.methods import hybrid
 
@@ -971,8 +1004,11 @@ def test_swap_check_refines_a_nearly_as_good_swap_on_a_poor_body(monkeypatch):
         return params, score, []
 
     monkeypatch.setattr(hybrid, "repair_limbs", recorded)
+    body = AnnyParams.neutral()
+    explained = types.SimpleNamespace(points=body.vertices(canonical=True))  # a scan the body explains: no limb stages
     for head, slack, gain in ((True, hybrid.REPAIR_SLACK, hybrid.REPAIR_MIN_GAIN), (False, 1.0, 0.0)):
         calls.clear()
-        hybrid.check_swaps(AnnyParams.neutral(), 0.012, None, None, None, None, head=head)
+        hybrid.check_swaps(body, 0.012, explained, None, None, None, head=head)
+        assert all(c[0] != hybrid.LOCAL_STAGES for c in calls), calls
         assert calls[0] == ((hybrid.SWAPS,), slack, gain), calls
         assert ((hybrid.HEAD_STAGE,), 1.0, 0.0) in calls if head else all(c[0] != (hybrid.HEAD_STAGE,) for c in calls)

@@ -33,7 +33,9 @@
    on the swapped body and on the body before the swap, the better-scoring kept (a knee folded the wrong
    way can let swapped legs explain the scan better than the body, yet worse than the body with the knee
    reset); where none is kept and the body scores above ``HEAD_REPAIR_SCORE``, the resets of its limbs
-   turned far from rest (``RESET_MIN_DEG``) are tried on it.
+   turned far from rest (``RESET_MIN_DEG``) are tried on it; where the body then still leaves a limb's worth of the
+   scan's points unexplained (``UNEXPLAINED_REPAIR_SHARE``), the repair's resets, exchanges and reaches
+   (``LOCAL_STAGES``: a forearm fitted onto the face scored 8.8 mm; BENCHMARKS "Session 41").
    If the refined body still explains a full
    scan poorly (``REPAIR_SCORE``), it is repaired
    (:func:`repair_limbs`): first the facing flipped (``FLIP``: LVD's gross failures on wide poses
@@ -189,6 +191,11 @@ EXCHANGE_CHAIN = {EXCHANGES[0]: ("upperarm01.L", "lowerarm01.L", "wrist.L"),
                   EXCHANGES[1]: ("upperarm01.R", "lowerarm01.R", "wrist.R")}  # move -> (top, middle, end bone)
 EXCHANGE_MIN_BEND_DEG = 60.0  # ... tried only on an arm the fit bends at least this far (a straight arm exchanged is itself)
 STAGES = ((FLIP, UPPER_FLIP), SWAPS, RESETS, EXCHANGES, REACHES, HEAD_STAGE)
+# a full scan's body under REPAIR_SCORE that still leaves more than this share of the scan's points unexplained after the swap
+# check (:func:`unexplained_mask`) gets the repair's limb stages, LOCAL_STAGES, one pass (held-out arms crossed 10100, BENCHMARKS
+# "Session 41")
+UNEXPLAINED_REPAIR_SHARE = 0.003
+LOCAL_STAGES = (RESETS, EXCHANGES, REACHES)
 # the single views' repair: the facing flipped (a body fitted facing the other way: fresh single view 9406 385.8 -> 8.2 mm,
 # BENCHMARKS "Session 39"), the head at rest, the forearms and arms at rest, the reaches
 SINGLE_VIEW_STAGES = ((FLIP,), (HEAD_RESET,), SINGLE_VIEW_RESETS, REACHES)
@@ -279,8 +286,6 @@ def reach_move(params, name: str, points: np.ndarray, opts, deadline):
     None when fewer than ``REACH_MIN_SHARE`` of the points are unexplained within reach. A limb fitted far
     from its points is held there by the scan points it lies on; pointed at the points nobody explains, a
     refinement can lay it on them."""
-    from scipy.spatial import cKDTree
-
     from meshreg import anny_fit
     from meshreg.anny_data import anny_data
 
@@ -291,8 +296,7 @@ def reach_move(params, name: str, points: np.ndarray, opts, deadline):
     start.pose[descendants(labels[top])] = 0.0
     rest = start.joints(canonical=True)  # the limb straight, at rest, on the fitted body
     length = np.linalg.norm(rest[end] - rest[top])
-    far = cKDTree(params.vertices(canonical=True)).query(points)[0] > anny_fit.SCAN_REACH
-    unexplained = points[far]
+    unexplained = points[unexplained_mask(params.vertices(canonical=True), points)]
     unexplained = unexplained[np.linalg.norm(unexplained - rest[top], axis=1) < length + REACH_MARGIN]
     if len(unexplained) < REACH_MIN_SHARE * len(points):
         return None
@@ -493,7 +497,27 @@ def check_swaps(params, score: float, target, opts, deadline, judge, head: bool)
     # (a test's 48 mm; flipped, then swapped, it ended facing backwards, legs 833 mm off)
     params, score, more = repair_limbs(params, score, target, opts, deadline, ((FLIP,),), 1, judge, slack=REPAIR_SLACK,
                                        min_gain=REPAIR_MIN_GAIN)
-    return params, score, kept + more
+    kept = kept + more
+    # a forearm fitted onto another part (held-out arms crossed 10100: the right hand on the face, 184 mm off, the body
+    # scoring 8.8 mm) leaves its own points unexplained, which the score, a mean, barely sees
+    if unexplained_mask(params.vertices(canonical=True), target.points).mean() > UNEXPLAINED_REPAIR_SHARE:
+        params, score, more = repair_limbs(params, score, target, opts, deadline, LOCAL_STAGES, 1, judge, slack=REPAIR_SLACK,
+                                           min_gain=REPAIR_MIN_GAIN)
+        kept = kept + more
+    return params, score, kept
+
+
+def unexplained_mask(vertices: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(N,) bool: the scan's points (N, 3) farther than ``anny_fit.SCAN_REACH`` from every body vertex (V, 3), both
+    canonical metres. Their share is a limb's worth where a limb lies on another part, and about 0 where the body is
+    right (measured on the 118 full scans of the case sets and combo sets under ``REPAIR_SCORE``, after the swap check:
+    at most 0.024%, on a scan with a floor and stray points; 0.54% on held-out arms crossed 10100, its right hand on
+    the face; BENCHMARKS "Session 41")."""
+    from scipy.spatial import cKDTree
+
+    from meshreg.anny_fit import SCAN_REACH
+
+    return cKDTree(vertices).query(points)[0] > SCAN_REACH
 
 
 def moves_refined_fully(params, score: float, target, opts, deadline, judge):
