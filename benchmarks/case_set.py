@@ -1,7 +1,7 @@
 """The hybrid on a fixed set of synthetic cases, V2V and seconds per case: the set used to judge a change
 to the hybrid (it is chaotic: a change is judged on many cases, not one).
 
-    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|depth|views|stances|stances2|booth|sparse|scenes|fresh|unseen|meshes|poses|reversed|mixed] [--seeds A,B] [--json OUT]
+    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|depth|views|stance_views|stances|stances2|booth|sparse|scenes|fresh|unseen|meshes|poses|reversed|mixed] [--seeds A,B] [--json OUT]
 
 Cases are :mod:`lvd_eval`'s (3 mm noise, any facing, 40k points): ``full``: the 9 held-out full scans
 (rest, everyday, wide; seeds 5000+) and the wide scans of the dev seeds 6000-6400 (15); ``single``: the
@@ -26,7 +26,8 @@ other way and ``scenes``' 3 everyday point clouds plus 3 wide ones (seeds 7110-7
 rule was tuned on them before). ``stances``: 16 full scans (40k points, 3 mm noise, any facing) of 8 more structured
 poses (``poses.AIMED_STANCES``: arms crossed, hands on hips, hands behind the head, kneeling, a lunge, bending forward, a
 knee raised, an arm reaching up; seeds 10000-10001), first run in session 40; ``stances2``: the same stances on other bodies
-and facings (seeds 10002-10003), first run in session 40 after the exchange stage was chosen on ``stances``.
+and facings (seeds 10002-10003), first run in session 40 after the exchange stage was chosen on ``stances``;
+``stance_views``: the same 8 stances as 16 orthographic single views (seeds 10200-10201), first run in session 41.
 """
 from __future__ import annotations
 
@@ -105,6 +106,9 @@ def case_list(which: str) -> list:
     elif which == "stances2":  # first run in session 40 after the exchange stage was set on "stances": the same stances, other bodies
         base = SynthOptions(kind="points", n_points=40_000, noise_mm=3.0, yaw_deg=None)
         out += [(f"stance_{st}", dataclasses.replace(base, stance=st), s) for st in AIMED_STANCES for s in (10002, 10003)]
+    elif which == "stance_views":  # first run in session 41: the stances of "stances" as orthographic single views, other bodies
+        base = SynthOptions(kind="partial", n_points=40_000, noise_mm=3.0, yaw_deg=None)
+        out += [(f"view_{st}", dataclasses.replace(base, stance=st), s) for st in AIMED_STANCES for s in (10200, 10201)]
     elif which == "views":  # first run in session 39: 12 fresh orthographic single views (everyday poses, any facing)
         base = SynthOptions(kind="partial", n_points=40_000, wideness=0.35, noise_mm=3.0, yaw_deg=None)
         out += [("view_partial", base, s) for s in range(9400, 9412)]

@@ -464,11 +464,13 @@ def check_swaps(params, score: float, target, opts, deadline, judge, head: bool)
     threshold: 20.9 -> 1.6 mm V2V, BENCHMARKS "Session 18"), and the resets on the body before the swap
     as well, the better-scoring of the two kept ("Session 25"); with ``head`` and no swap kept, the resets
     of the limbs turned at least ``RESET_MIN_DEG`` (:func:`folded_resets`; kept by ``REPAIR_MIN_GAIN``;
-    "Session 25"); last the facing flipped (``FLIP``, refined
+    "Session 25"); then the facing flipped (``FLIP``, refined
     fully when quick-ranked within ``REPAIR_SLACK`` of the body and kept by ``REPAIR_MIN_GAIN``, as in
     the repair: a body fitted front-to-back can explain a scan as well as 14.2 mm, against 10.6 flipped;
-    measured on a cut scan, 198.8 -> 52.1 mm V2V, BENCHMARKS "Session 24"). Returns (params, score,
-    moves kept)."""
+    measured on a cut scan, 198.8 -> 52.1 mm V2V, BENCHMARKS "Session 24"); then, where the body still leaves more than
+    ``UNEXPLAINED_REPAIR_SHARE`` of the scan's points unexplained (:func:`unexplained_mask`), the repair's limb stages
+    (``LOCAL_STAGES``, one pass, refined fully within ``REPAIR_SLACK``, kept by ``REPAIR_MIN_GAIN``: held-out arms crossed
+    10100, 28.18 -> 2.58 mm, "Session 41"). Returns (params, score, moves kept)."""
     before = (params, score)
     # a body explaining the scan poorly (above HEAD_REPAIR_SCORE): a swap quick-ranked within REPAIR_SLACK is refined fully
     # and kept by REPAIR_MIN_GAIN, as in the repair (held-out 5020: swapped legs quick-scored 14.82 against the body's 14.64,
@@ -510,9 +512,9 @@ def check_swaps(params, score: float, target, opts, deadline, judge, head: bool)
 def unexplained_mask(vertices: np.ndarray, points: np.ndarray) -> np.ndarray:
     """(N,) bool: the scan's points (N, 3) farther than ``anny_fit.SCAN_REACH`` from every body vertex (V, 3), both
     canonical metres. Their share is a limb's worth where a limb lies on another part, and about 0 where the body is
-    right (measured on the 118 full scans of the case sets and combo sets under ``REPAIR_SCORE``, after the swap check:
-    at most 0.024%, on a scan with a floor and stray points; 0.54% on held-out arms crossed 10100, its right hand on
-    the face; BENCHMARKS "Session 41")."""
+    right (measured on the 146 full scans of the case sets, combo sets and cut scans under ``REPAIR_SCORE``, after the
+    swap check: at most 0.024%, on a scan with a floor and stray points; 0.54% on held-out arms crossed 10100, its right
+    hand on the face; BENCHMARKS "Session 41")."""
     from scipy.spatial import cKDTree
 
     from meshreg.anny_fit import SCAN_REACH
