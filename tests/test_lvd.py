@@ -812,6 +812,20 @@ def test_arm_reset_on_a_single_view():
     assert err(fixed) < 0.2 * err(bent), (err(fixed), err(bent))
 
 
+def test_single_view_flip_is_refined_however_it_scores_as_built():
+    """Held-out single view 10201 of hands behind the head (``case_set.py --set stance_views``) is fitted facing backwards,
+    182 mm off. Its facing flip as built scores 2.7 times the body (the raised arms fitted from rest to the mirrored
+    skeleton come out far off), where ``START_HOPELESS`` would drop it unrefined; the single views refine it
+    (``SINGLE_VIEW_ANY_START``), and refined it explains the view far better and is kept (20 mm)."""
+    from meshreg import api
+    from meshreg.synth import SynthOptions, body_case
+
+    case = body_case(10201, SynthOptions(kind="partial", n_points=40_000, noise_mm=3.0, yaw_deg=None, stance="hands_behind_head"))
+    reg = api.register(case.scan, seed=0)
+    v2v = np.linalg.norm(reg.vertices - case.gt, axis=1).mean()
+    assert "facing flipped" in reg.info["prealign"]["limb_repairs"] and v2v < 0.04, (reg.info["prealign"]["limb_repairs"], v2v)
+
+
 def test_single_view_repair_flips_a_body_fitted_facing_backwards():
     """On a single view seen from the front a body fitted facing the other way (its skeleton mirrored, as LVD's
     front-to-back confusion leaves it; fresh 9406: 385.8 mm) is turned round by the single views' first stage,

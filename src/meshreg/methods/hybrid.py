@@ -57,7 +57,8 @@
    scans 5.0 -> 3.0 and 6.4 -> 4.2 mm; 3-5 s more). Not on single views, where ``fit_score`` cannot see
    the unseen side (measured: a leg swap chosen there went 24.5 -> 179.6 mm); there (``SINGLE_VIEW_STAGES``) the first
    move is the facing flipped (``FLIP``, judged by ``view_score``: a body fitted facing the other way explains the seen
-   side worse; fresh single view 9406 385.8 -> 8.2 mm, BENCHMARKS "Session 39"), then the neck and
+   side worse; fresh single view 9406 385.8 -> 8.2 mm, BENCHMARKS "Session 39"; refined however it scores as built,
+   ``SINGLE_VIEW_ANY_START``: held-out hands behind the head 182.0 -> 19.9 mm, "Session 41"), then the neck and
    head put back at rest (``HEAD_RESET``): LVD is weakest on views from behind, and the fitted
    head turns 30-60 degrees with its errors (measured on 24 single views: 15 better, by up to
    57 mm, one 2.6 mm worse, mean 42.4 -> 35.8 mm; ``limb_repairs`` in the report names it), then a
@@ -199,6 +200,10 @@ LOCAL_STAGES = (RESETS, EXCHANGES, REACHES)
 # the single views' repair: the facing flipped (a body fitted facing the other way: fresh single view 9406 385.8 -> 8.2 mm,
 # BENCHMARKS "Session 39"), the head at rest, the forearms and arms at rest, the reaches
 SINGLE_VIEW_STAGES = ((FLIP,), (HEAD_RESET,), SINGLE_VIEW_RESETS, REACHES)
+# ... the flip refined quickly however it scores as built: fitted to the mirrored skeleton from rest, raised arms come out far
+# off (held-out hands behind the head 10201, fitted facing backwards: 182.0 mm; the flip as built 2.7x the body's view_score,
+# after one quick round 1.5x, refined fully 0.55x and 22.3 mm V2V; BENCHMARKS "Session 41")
+SINGLE_VIEW_ANY_START = (FLIP,)
 HEAD_BONES = ("neck01", "neck02", "neck03", "head")
 RESET_TOP = {"lower leg.L at rest": "lowerleg01.L", "lower leg.R at rest": "lowerleg01.R", "forearm.L at rest": "lowerarm01.L",
              "forearm.R at rest": "lowerarm01.R", "arm.L at rest": "upperarm01.L", "arm.R at rest": "upperarm01.R",
@@ -382,7 +387,7 @@ def rest_gain(params, name: str) -> float:
 
 
 def repair_limbs(params, score: float, target, opts, deadline, stages=None, passes: int = REPAIR_PASSES, judge=None,
-                 slack: float = 1.0, min_gain: float = 0.0, tie: float = 0.0):
+                 slack: float = 1.0, min_gain: float = 0.0, tie: float = 0.0, any_start: tuple = ()):
     """Repair of a refined body that explains the scan poorly: in each stage every move
     (:func:`limb_move`) is refined on the scan quickly (``REPAIR_ROUNDS`` rounds on ``REPAIR_VERTICES``
     vertices) and the best-explaining one, if better than the body (``slack``), is refined fully and
@@ -405,7 +410,8 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
     quick-score below ``1 + tie`` times the best of the body's score and the moves', the one taking the body farthest
     toward rest (:func:`rest_gain`) is
     refined fully instead and kept if it scores below ``1 + tie`` times the body's (a limb the scan cannot see is
-    likelier at rest than where the fit left it). Returns (params, its score, names of the moves kept)."""
+    likelier at rest than where the fit left it); ``any_start``: moves refined quickly however they score as built
+    (``START_HOPELESS`` does not drop them). Returns (params, its score, names of the moves kept)."""
     from meshreg.api import fit_score
 
     judge = judge or (lambda v: fit_score(v, target.points))
@@ -425,7 +431,7 @@ def repair_limbs(params, score: float, target, opts, deadline, stages=None, pass
                 is hopeless as built or after its first quick round."""
                 deadline.check("the limb repair")
                 moved = limb_move(params, name, quick, deadline, target.points)
-                if moved is None or judge(moved.vertices(canonical=True)) > START_HOPELESS * score:
+                if moved is None or (name not in any_start and judge(moved.vertices(canonical=True)) > START_HOPELESS * score):
                     return None
                 moved = refined_on_scan(moved, target, quick, deadline, stop=hopeless)
                 if len(moved.info["scan_refinement"]) < quick.scan_rounds:  # dropped as hopeless
@@ -694,7 +700,7 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
                                                        min_gain=REPAIR_MIN_GAIN)
         elif partial:
             params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, SINGLE_VIEW_STAGES, 1, judge,
-                                                       tie=SINGLE_VIEW_TIE)
+                                                       tie=SINGLE_VIEW_TIE, any_start=SINGLE_VIEW_ANY_START)
         else:
             params, body_score, repairs = check_swaps(params, body_score, target, fo, deadline, judge, head)
         timings["limb_repair" if limbs else "head_repair" if head else "swap_check"] = time.perf_counter() - t
