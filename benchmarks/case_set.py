@@ -28,6 +28,8 @@ poses (``poses.AIMED_STANCES``: arms crossed, hands on hips, hands behind the he
 knee raised, an arm reaching up; seeds 10000-10001), first run in session 40; ``stances2``: the same stances on other bodies
 and facings (seeds 10002-10003), first run in session 40 after the exchange stage was chosen on ``stances``;
 ``stance_views``: the same 8 stances as 16 orthographic single views (seeds 10200-10201), first run in session 41.
+Since session 42 the stances' bent elbows and knees bend as a hinge (BENCHMARKS "Session 42"; before, the elbows bent
+sideways too).
 """
 from __future__ import annotations
 

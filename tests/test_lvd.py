@@ -493,24 +493,26 @@ def test_exchange_stage_unfolds_an_arm_fitted_as_its_mirror_v():
     s_wrong = fit_score(wrong.vertices(canonical=True), scan.points)
     fixed, score, kept = hybrid.repair_limbs(wrong, s_wrong, scan, opts, Deadline(), (hybrid.EXCHANGES,), 1)
     assert err(wrong) > 0.08 and kept == ["arm.R elbow and hand exchanged"], (err(wrong), kept)
-    # what is left is the arm's twist about its own axis, which the surface of a bent arm hardly shows (34 mm here)
+    # what is left is the arm's twist about its own axis, which the surface of a bent arm hardly shows
     assert err(fixed) < 0.05 and err(fixed) < 0.15 * err(wrong) and score < s_wrong, (err(fixed), err(wrong), score, s_wrong)
 
 
-def test_a_body_leaving_a_limbs_worth_of_points_unexplained_gets_the_limb_stages():
-    """Held-out arms crossed 10100 (a mesh scan, ``heldout_combo.py --set stances``), refined: its right forearm lies folded
-    onto the face, the hand 184 mm off, yet the body explains the scan at 8.8 mm, under every repair threshold, and the
-    swap check's own moves keep nothing. It leaves 0.5% of the scan's points farther than 5 cm from it (the truth none),
-    so the swap check goes on to the limb stages, whose forearm at rest the refinement lays on its points."""
+def test_a_body_leaving_a_limbs_worth_of_points_unexplained_gets_the_limb_stages(monkeypatch):
+    """Held-out arms crossed 10100 (a mesh scan, ``heldout_combo.py --set stances`` as in session 41, its elbows bent
+    sideways: ``poses.HINGED`` empty), refined: its right forearm lies folded onto the face, the hand 184 mm off, yet the
+    body explains the scan at 8.8 mm, under every repair threshold, and the swap check's own moves keep nothing. It
+    leaves 0.5% of the scan's points farther than 5 cm from it (the truth none), so the swap check goes on to the limb
+    stages, whose forearm at rest the refinement lays on its points."""
     from pathlib import Path
 
-    from meshreg import anny_fit, body, prepare
+    from meshreg import anny_fit, body, poses, prepare
     from meshreg.anny_params import AnnyParams
     from meshreg.api import fit_score
     from meshreg.errors import Deadline
     from meshreg.methods import hybrid
     from meshreg.synth import SynthOptions, body_case
 
+    monkeypatch.setattr(poses, "HINGED", {})  # the stance as it was: the fixture is the body fitted to that scan
     case = body_case(10100, SynthOptions(kind="mesh", stance="arms_crossed", wideness=0.2, yaw_deg=None, noise_mm=3.0))
     target = prepare.prepare_target(case.scan, prepare.frame_for("m", "z"), rng=np.random.default_rng(0))
     state = np.load(Path(__file__).parent / "data" / "arms_crossed_10100_refined.npz")  # the hybrid's body entering the swap check
@@ -812,13 +814,16 @@ def test_arm_reset_on_a_single_view():
     assert err(fixed) < 0.2 * err(bent), (err(fixed), err(bent))
 
 
-def test_single_view_flip_is_refined_however_it_scores_as_built():
-    """Held-out single view 10201 of hands behind the head (``case_set.py --set stance_views``) is fitted facing backwards,
-    182 mm off. Its facing flip as built scores 2.7 times the body (the raised arms fitted from rest to the mirrored
-    skeleton come out far off), where ``START_HOPELESS`` would drop it unrefined; the single views refine it
-    (``SINGLE_VIEW_ANY_START``), and refined it explains the view far better and is kept (20 mm)."""
-    from meshreg import api
+def test_single_view_flip_is_refined_however_it_scores_as_built(monkeypatch):
+    """Held-out single view 10201 of hands behind the head (``case_set.py --set stance_views`` as in session 41, its
+    elbows bent sideways: ``poses.HINGED`` empty) is fitted facing backwards, 182 mm off. Its facing flip as built scores
+    2.7 times the body (the raised arms fitted from rest to the mirrored skeleton come out far off), where
+    ``START_HOPELESS`` would drop it unrefined; the single views refine it (``SINGLE_VIEW_ANY_START``), and refined it
+    explains the view far better and is kept (20 mm)."""
+    from meshreg import api, poses
     from meshreg.synth import SynthOptions, body_case
+
+    monkeypatch.setattr(poses, "HINGED", {})
 
     case = body_case(10201, SynthOptions(kind="partial", n_points=40_000, noise_mm=3.0, yaw_deg=None, stance="hands_behind_head"))
     reg = api.register(case.scan, seed=0)

@@ -57,7 +57,8 @@ STANCES = ("tpose", "sitting", "squat", "arms_up", "walking")  # structured pose
 FIRST_STANCES = STANCES  # those of session 27's held-out sets
 # Stances whose limbs are aimed at directions in the body's frame (+x left, -y forward, +z up), the left side given,
 # the right side mirrored in x: {bone: direction (3,) its bone (head to its child's head) points along}. The bones of a
-# chain are listed parent first; a bone not listed keeps its rest direction relative to its parent.
+# chain are listed parent first; a bone not listed keeps its rest direction relative to its parent. A bent elbow or knee
+# bends in its own plane (:func:`aimed_angles`, since session 42).
 AIMED_STANCES = {
     "arms_crossed": {"upperarm01": (0.12, -0.45, -1.0), "lowerarm01": (-1.0, -0.45, 0.12)},  # forearms across the chest
     "hands_on_hips": {"upperarm01": (1.0, 0.35, -0.75), "lowerarm01": (-0.75, -0.25, -0.9)},
@@ -108,6 +109,10 @@ AIM_END = {"upperarm01": "lowerarm01", "lowerarm01": "wrist", "upperleg01": "low
            "spine04": "spine03", "spine03": "spine02", "spine02": "spine01", "spine01": "neck01"}  # a bone's direction: its head to this bone's
 
 
+HINGED = {"upperarm01": "lowerarm01", "upperleg01": "lowerleg01"}  # a limb's bone and the child bent by its hinge
+HINGE_STRAIGHT_DEG = 10.0  # a limb's two aims within this of each other: no twist added (:func:`_hinge_twist`)
+
+
 def _minimal_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(3, 3) the smallest rotation taking direction a (3,) to direction b (3,)."""
     a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
@@ -120,9 +125,26 @@ def _minimal_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.eye(3) + k + k @ k / (1 + c)
 
 
+def _hinge_twist(hinge: np.ndarray, parent_dir: np.ndarray, child_dir: np.ndarray) -> np.ndarray:
+    """(3, 3) the turn about ``parent_dir`` (3,) that takes the (3,) axis ``hinge`` (normal to it) along the normal of
+    the plane from ``parent_dir`` to ``child_dir``, both (3,): a hinge about it then bends the child along its direction,
+    within the limb's plane. Identity where the two directions are within ``HINGE_STRAIGHT_DEG`` of each other (the
+    limb nearly straight: any twist bends it so)."""
+    a = parent_dir / np.linalg.norm(parent_dir)
+    w = np.cross(a, child_dir / np.linalg.norm(child_dir))
+    if np.linalg.norm(w) < np.sin(np.deg2rad(HINGE_STRAIGHT_DEG)):
+        return np.eye(3)
+    h = hinge - (hinge @ a) * a
+    return _minimal_rotation(h, w)  # both normal to a: the turn is about a
+
+
 def aimed_angles(name: str, phenotype=None) -> dict:
     """{bone: (3,) radians} of an :data:`AIMED_STANCES` stance on this phenotype's (6,) rest skeleton: each listed
-    bone turned by the smallest rotation that points it along its direction, its parent's turn kept (no twist added)."""
+    bone turned by the smallest rotation that points it along its direction, its parent's turn kept; an upper arm or
+    thigh whose forearm or shin is aimed too is then twisted about its own direction so that the elbow or knee bends in
+    its own plane (the normal of the rest bone and its child's: Anny's elbow is bent 42 degrees at rest), as a human
+    one does, not sideways (before session 42 the elbows of arms crossed, hands on hips and hands behind the head bent
+    62-130 degrees sideways)."""
     from meshreg import body
     from meshreg.rotations import rotmat_to_rotvec
 
@@ -145,6 +167,11 @@ def aimed_angles(name: str, phenotype=None) -> dict:
             rest_dir = up @ (heads[labels.index(end)] - heads[i])
             target = np.asarray(direction, np.float64) * np.array([sign, 1.0, 1.0])
             turned[i] = _minimal_rotation(rest_dir, target) @ up
+            child = HINGED.get(bone)
+            if child in aims:  # the limb's twist that lets its hinge (elbow, knee) bend the child along its own aim
+                tip = labels.index(f"{AIM_END[child]}.{side}")
+                hinge = np.cross(heads[labels.index(end)] - heads[i], heads[tip] - heads[labels.index(end)])
+                turned[i] = _hinge_twist(turned[i] @ hinge, target, np.asarray(aims[child], np.float64) * [sign, 1.0, 1.0]) @ turned[i]
             angles[full] = rotmat_to_rotvec(torch.as_tensor(up.T @ turned[i])).numpy()
     return angles
 
