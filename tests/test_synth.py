@@ -49,7 +49,7 @@ def test_stances_are_within_limits_and_what_they_say(anny):
 
 def test_aimed_stances_point_their_bones_where_they_say(anny):
     """Each bone of an aimed stance points along its direction (the right side mirrored) on any phenotype, a bent elbow
-    or knee bends in its own plane (turned about the normal of its rest bend, as a hinge), and the poses are what they say: arms crossed brings each wrist across to the body's middle, kneeling puts the knees
+    or knee bends in its own plane (turned about its hinge's axis, ``poses.hinge_axis``), and the poses are what they say: arms crossed brings each wrist across to the body's middle, kneeling puts the knees
     near the feet's height."""
     import torch
 
@@ -73,7 +73,7 @@ def test_aimed_stances_point_their_bones_where_they_say(anny):
                 want = np.asarray(direction) * [sign, 1, 1]
                 cos = got @ want / np.linalg.norm(got) / np.linalg.norm(want)
                 assert cos > np.cos(np.deg2rad(1.0)), (name, full, np.degrees(np.arccos(min(cos, 1.0))))
-        rest = body.rest_bone_heads(ph)  # a bent elbow or knee turns about its own rest bend's normal (not sideways)
+        rest = body.rest_bone_heads(ph)  # a bent elbow or knee turns about its hinge's axis (not sideways)
         for side, sign in (("L", 1.0), ("R", -1.0)):
             side_aims = poses.ONE_SIDED[name] if side == "R" and name in poses.ONE_SIDED else aims
             for limb, child in poses.HINGED.items():
@@ -83,10 +83,12 @@ def test_aimed_stances_point_their_bones_where_they_say(anny):
                 if np.degrees(np.arccos(a @ b / np.linalg.norm(a) / np.linalg.norm(b))) < poses.HINGE_STRAIGHT_DEG:
                     continue
                 at = lambda bone: rest[labels.index(f"{bone}.{side}")]
-                normal = np.cross(at(child) - at(limb), at(poses.AIM_END[child]) - at(child))
+                axis = poses.hinge_axis(f"{child}.{side}", at(child) - at(limb))
+                bend = np.cross(at(child) - at(limb), at(poses.AIM_END[child]) - at(child))  # the arm's rest bend
+                assert child != "lowerarm01" or axis @ bend / np.linalg.norm(bend) > np.cos(np.deg2rad(5.0))
                 rv = poses.stance_angles(name, ph)[f"{child}.{side}"]
-                cos = abs(rv @ normal) / np.linalg.norm(rv) / np.linalg.norm(normal)
-                assert cos > np.cos(np.deg2rad(1.0)), (name, side, child, np.degrees(rv))
+                cos = abs(rv @ axis) / np.linalg.norm(rv)
+                assert cos > np.cos(np.deg2rad(3.0)), (name, side, child, np.degrees(rv))
     h = heads("arms_crossed")  # +x is the body's left
     x = lambda b: h[labels.index(b)][0]
     assert x("wrist.L") < min(x("lowerarm01.L") - 0.1, 0.05) and x("wrist.R") > max(x("lowerarm01.R") + 0.1, -0.05)

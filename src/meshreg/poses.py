@@ -125,6 +125,17 @@ def _minimal_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.eye(3) + k + k @ k / (1 + c)
 
 
+def hinge_axis(child: str, limb_dir: np.ndarray) -> np.ndarray:
+    """(3,) unit axis about which the hinge at the head of ``child`` (an elbow's or knee's bone, sided) flexes at rest: the
+    joint limits' flexion axis (x, signed as the limits' x range flexes) made normal to the limb's bone above it,
+    ``limb_dir`` (3,) at rest. On Anny's arm (its elbow bent 42 degrees at rest) it is within 2-4 degrees of the rest bend's
+    normal; on the leg (nearly straight at rest) the knee's left-right axis."""
+    lo, hi = mirrored_limits()[child][0]
+    a = np.asarray(limb_dir, np.float64) / np.linalg.norm(limb_dir)
+    h = np.array([1.0, 0.0, 0.0]) - a[0] * a
+    return np.sign(hi + lo) * h / np.linalg.norm(h)
+
+
 def _hinge_twist(hinge: np.ndarray, parent_dir: np.ndarray, child_dir: np.ndarray) -> np.ndarray:
     """(3, 3) the turn about ``parent_dir`` (3,) that takes the (3,) axis ``hinge`` (normal to it) along the normal of
     the plane from ``parent_dir`` to ``child_dir``, both (3,): a hinge about it then bends the child along its direction,
@@ -142,8 +153,7 @@ def aimed_angles(name: str, phenotype=None) -> dict:
     """{bone: (3,) radians} of an :data:`AIMED_STANCES` stance on this phenotype's (6,) rest skeleton: each listed
     bone turned by the smallest rotation that points it along its direction, its parent's turn kept; an upper arm or
     thigh whose forearm or shin is aimed too is then twisted about its own direction so that the elbow or knee bends in
-    its own plane (the normal of the rest bone and its child's: Anny's elbow is bent 42 degrees at rest), as a human
-    one does, not sideways (before session 42 the elbows of arms crossed, hands on hips and hands behind the head bent
+    its own plane (about :func:`hinge_axis`), as a human one does, not sideways (before session 42 the elbows of arms crossed, hands on hips and hands behind the head bent
     62-130 degrees sideways)."""
     from meshreg import body
     from meshreg.rotations import rotmat_to_rotvec
@@ -169,8 +179,7 @@ def aimed_angles(name: str, phenotype=None) -> dict:
             turned[i] = _minimal_rotation(rest_dir, target) @ up
             child = HINGED.get(bone)
             if child in aims:  # the limb's twist that lets its hinge (elbow, knee) bend the child along its own aim
-                tip = labels.index(f"{AIM_END[child]}.{side}")
-                hinge = np.cross(heads[labels.index(end)] - heads[i], heads[tip] - heads[labels.index(end)])
+                hinge = hinge_axis(f"{child}.{side}", heads[labels.index(end)] - heads[i])
                 turned[i] = _hinge_twist(turned[i] @ hinge, target, np.asarray(aims[child], np.float64) * [sign, 1.0, 1.0]) @ turned[i]
             angles[full] = rotmat_to_rotvec(torch.as_tensor(up.T @ turned[i])).numpy()
     return angles
