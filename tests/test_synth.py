@@ -49,8 +49,8 @@ def test_stances_are_within_limits_and_what_they_say(anny):
 
 def test_aimed_stances_point_their_bones_where_they_say(anny):
     """Each bone of an aimed stance points along its direction (the right side mirrored) on any phenotype, a bent elbow
-    or knee bends in its own plane (turned about its hinge's axis, ``poses.hinge_axis``), and the poses are what they say: arms crossed brings each wrist across to the body's middle, kneeling puts the knees
-    near the feet's height."""
+    or knee bends in its own plane (turned about its hinge's axis, ``poses.hinge_axis``), and the poses are what they
+    say: arms crossed brings each wrist across to the body's middle, kneeling puts the knees near the feet's height."""
     import torch
 
     from meshreg import body

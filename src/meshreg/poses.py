@@ -153,8 +153,8 @@ def aimed_angles(name: str, phenotype=None) -> dict:
     """{bone: (3,) radians} of an :data:`AIMED_STANCES` stance on this phenotype's (6,) rest skeleton: each listed
     bone turned by the smallest rotation that points it along its direction, its parent's turn kept; an upper arm or
     thigh whose forearm or shin is aimed too is then twisted about its own direction so that the elbow or knee bends in
-    its own plane (about :func:`hinge_axis`), as a human one does, not sideways (before session 42 the elbows of arms crossed, hands on hips and hands behind the head bent
-    62-130 degrees sideways)."""
+    its own plane (about :func:`hinge_axis`), as a human one does, not sideways (before session 42 the elbows of arms
+    crossed, hands on hips and hands behind the head bent 62-130 degrees sideways)."""
     from meshreg import body
     from meshreg.rotations import rotmat_to_rotvec
 
