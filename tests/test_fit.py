@@ -333,6 +333,66 @@ def test_pose_prior_keeps_joints_within_limits(anny):
     assert free.pose[labels.index("lowerleg01.L"), 0] < np.deg2rad(-25)
 
 
+def _elbows_bent_as_hinges(deg: float):
+    """Anny's neutral body with both elbows flexed ``deg`` about their own hinge (beyond the rest bend), and the
+    elbows' indices."""
+    from meshreg.anny_fit import hinge_limits
+    from meshreg.anny_params import AnnyParams
+
+    idx, frames, _, _ = hinge_limits()
+    truth = AnnyParams.neutral()
+    truth.pose[idx] = np.deg2rad(deg) * frames[:, 0]
+    return truth, idx
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_limit_excess_is_the_nearer_box_per_bone(anny, dtype):
+    """``limit_excess`` against a per-bone loop: the squared angles outside the box of :mod:`meshreg.poses`, and for
+    an elbow with ``hinge`` those of whichever box (that one or its own) is nearer; finite gradients at rest, on a
+    box's edge and where the two boxes tie."""
+    from meshreg.anny_fit import hinge_limits, limit_arrays, limit_box, limit_excess
+
+    rng = np.random.default_rng(0)
+    lo, hi = limit_arrays()
+    idx, frames, h_lo, h_hi = hinge_limits()
+    out = lambda x, a, b: np.square(np.maximum(a - x, 0) + np.maximum(x - b, 0))
+    for trial in range(5):
+        pose = rng.normal(0, 0.8, lo.shape)
+        for hinge in (False, True):
+            got = limit_excess(torch.as_tensor(pose, dtype=dtype), limit_box(dtype, hinge)).numpy()
+            want = np.where(np.isfinite(lo), out(pose, lo, hi), 0.0)
+            if hinge:
+                for k, j in enumerate(idx):
+                    own = out(frames[k] @ pose[j], h_lo[k], h_hi[k])
+                    want[j] = want[j] if want[j].sum() <= own.sum() else own
+            np.testing.assert_allclose(got, want, rtol=1e-4 if dtype == torch.float32 else 1e-12, atol=1e-6)
+    truth, _ = _elbows_bent_as_hinges(70.0)
+    assert limit_excess(torch.as_tensor(truth.pose), limit_box(hinge=True))[idx].sum() == 0  # inside its own box
+    assert limit_excess(torch.as_tensor(truth.pose))[idx].sum() > np.deg2rad(20) ** 2  # past the other's z
+    edge = np.zeros_like(lo)
+    edge[idx] = h_hi[:, :1] * frames[:, 0]  # on the own box's edge (flexion)
+    tie = np.zeros_like(lo)
+    tie[idx] = np.deg2rad(1.0)  # a little out of both
+    for pose in (np.zeros_like(lo), edge, tie):
+        p = torch.as_tensor(pose, dtype=dtype).requires_grad_()
+        limit_excess(p, limit_box(dtype, True)).sum().backward()
+        assert torch.isfinite(p.grad).all()
+
+
+def test_an_elbow_bent_as_a_hinge_is_fitted_in_its_own_box(anny):
+    """Elbows flexed 70 degrees about their own hinge (as a human elbow bends; outside the box of
+    :mod:`meshreg.poses`, whose z it leaves by 27 degrees) are fitted from their exact correspondences with
+    ``elbow_hinge``; without it the fit stays in the box and misses them (1.9 mm V2V over the whole body)."""
+    from meshreg.anny_fit import FitOptions, fit_correspondences
+
+    truth, idx = _elbows_bent_as_hinges(70.0)
+    target = truth.vertices(canonical=True)
+    v2v_mm = lambda p: np.linalg.norm(p.vertices(canonical=True) - target, axis=1).mean() * 1000
+    free = fit_correspondences(target, init=truth, opts=FitOptions(elbow_hinge=True))
+    boxed = fit_correspondences(target, init=truth)
+    assert v2v_mm(free) < 0.1 and v2v_mm(boxed) > 1.0, (v2v_mm(free), v2v_mm(boxed))  # measured 0.00 and 1.88
+
+
 def test_repose_keeps_the_fitted_shape(anny):
     """Re-posing changes the pose only: bone lengths and the rest shape stay."""
     from meshreg import body

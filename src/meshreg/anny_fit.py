@@ -10,7 +10,8 @@ differentiable model (~9 ms per evaluation with the gradient on this CPU, ~6 ms 
 2. limbs: + the spine, neck, head, arms and legs (the bones with joint limits);
 3. everything: + hands, feet, toes and the rest, with a weak pull toward rest.
 
-The pose prior is a squared hinge outside the joint limits of :mod:`meshreg.poses`; the
+The pose prior is a squared hinge outside the joint limits of :mod:`meshreg.poses` (an elbow: outside the nearer
+of that box and one about its own hinge, :data:`HINGE_LIMITS_DEG`); the
 phenotype is bounded by construction (``0.5 + 0.5 sin u``, each fit starting ``PHENOTYPE_MARGIN``
 inside the bounds, where the gradient in u is not 0) with a weak pull toward the mean.
 A raw scan is registered first; the fit is then refined on the scan's surface (ICP rounds on
@@ -63,6 +64,7 @@ class FitOptions:
     scan_keep_curvature: bool = False  # scan refinement: L-BFGS keeps its curvature pairs from round to round (the hybrid: full scans)
     scan_unseen_rest: float = 0.0  # scan refinement: pull toward rest (per rad^2) of the bones whose vertices the scan barely matches
     scan_drop_border: bool = False  # scan refinement: a body vertex beyond the scan's border (a cut, a hole's rim) is not matched to it
+    elbow_hinge: bool = False  # the elbows may also bend within a box about their own hinge (HINGE_LIMITS_DEG; the hybrid: its last refinement)
 
     def as_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
@@ -94,6 +96,76 @@ def limit_arrays():
     return lo, hi
 
 
+# The elbow's second box of limits, about its own axes at rest, degrees: flexion about its hinge (0: Anny's rest
+# bend of ~42 degrees; -42 straight), twist about the forearm, sideways about their normal (the rows of
+# :func:`hinge_limits`' frames). With ``FitOptions.elbow_hinge`` a pose is penalised by the nearer of its two boxes.
+# The box of :mod:`meshreg.poses` (which the pose sampler draws from) is about Anny's x axis, 48 degrees from the bent
+# rest elbow's hinge: in it an elbow can neither straighten nor flex as a human one does past ~30 degrees (its z
+# leaves +-20). Measured on four aimed stances (:data:`meshreg.poses.AIMED_STANCES`), Anny fitted to the exact
+# correspondences from the truth: 4.0-5.4 mm V2V in that box alone, 1.3-4.1 with both (BENCHMARKS "Session 43").
+HINGE_LIMITS_DEG = {"lowerarm01": ((-45, 110), (-30, 30), (-10, 10))}
+
+
+def hinge_limits():
+    """The elbows' second box (:data:`HINGE_LIMITS_DEG`): (B,) bone indices, (B, 3, 3) their frames (rows:
+    :func:`meshreg.poses.hinge_axis`, the forearm's direction made normal to it, their cross product) on the mean
+    phenotype's rest skeleton, each side from its own, and (B, 3) lower and (B, 3) upper limits (radians), the same
+    on both sides (the frames mirror). Empty arrays when the dict is empty."""
+    return _hinge_limits(tuple(HINGE_LIMITS_DEG.items()))
+
+
+@functools.lru_cache(maxsize=4)
+def _hinge_limits(items: tuple):
+    from meshreg import body
+    from meshreg.anny_params import rest_model
+    from meshreg.poses import AIM_END, hinge_axis
+
+    labels = body.bone_labels()
+    with torch.no_grad():
+        heads = rest_model(torch.full((1, 6), 0.5, dtype=torch.float64))["rest_bone_poses"][0, :, :3, 3].numpy()
+    idx, frames, lo, hi = [], [], [], []
+    for bone, lims in items:
+        upper = next(b for b, e in AIM_END.items() if e == bone)
+        for side in ("L", "R"):
+            at = lambda b: heads[labels.index(f"{b}.{side}")]
+            e1 = hinge_axis(f"{bone}.{side}", at(bone) - at(upper))
+            e2 = at(AIM_END[bone]) - at(bone)
+            e2 = e2 - (e2 @ e1) * e1
+            e2 /= np.linalg.norm(e2)
+            idx.append(labels.index(f"{bone}.{side}"))
+            frames.append(np.stack([e1, e2, np.cross(e1, e2)]))
+            lo.append(np.deg2rad([l[0] for l in lims]))
+            hi.append(np.deg2rad([l[1] for l in lims]))
+    return (np.array(idx, dtype=np.int64), np.array(frames).reshape(-1, 3, 3), np.array(lo).reshape(-1, 3),
+            np.array(hi).reshape(-1, 3))
+
+
+def limit_box(dtype=torch.float64, hinge: bool = False) -> tuple:
+    """The joint limits as tensors for :func:`limit_excess`: (J, 3) lower and upper bounds (+-1e9 where a bone has
+    none), then, with ``hinge``, the elbows' second box (:func:`hinge_limits`: (B,) indices, (B, 3, 3) frames, (B, 3)
+    lower and upper bounds; without it, B = 0)."""
+    lo, hi = limit_arrays()
+    idx, frames, h_lo, h_hi = hinge_limits() if hinge else (np.zeros(0, np.int64), np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros((0, 3)))
+    t = lambda a: torch.as_tensor(np.asarray(a, np.float64), dtype=dtype)
+    return (t(np.where(np.isfinite(lo), lo, -1e9)), t(np.where(np.isfinite(hi), hi, 1e9)), torch.as_tensor(idx), t(frames),
+            t(h_lo), t(h_hi))
+
+
+def limit_excess(pose: torch.Tensor, box: tuple | None = None) -> torch.Tensor:
+    """(J, 3) the squared angles (rad^2) by which rotation vectors (J, 3) lie outside their joint limits, per axis (0
+    for a bone without limits); an elbow in ``box``'s second box is measured on the axes of whichever of its two boxes
+    is nearer. ``box``: :func:`limit_box` of the pose's dtype (made, without the second box, when None). The fit's
+    pose prior is ``limit_weight`` times its sum, the root excluded."""
+    lo, hi, idx, frames, h_lo, h_hi = limit_box(pose.dtype) if box is None else box
+    excess = (torch.relu(lo - pose) + torch.relu(pose - hi)).square()
+    if len(idx):  # the elbows: the nearer of the two boxes
+        own = torch.einsum("bij,bj->bi", frames, pose[idx])
+        other = (torch.relu(h_lo - own) + torch.relu(own - h_hi)).square()
+        nearer = excess[idx].sum(-1, keepdim=True) <= other.sum(-1, keepdim=True)
+        excess = excess.index_put((idx,), torch.where(nearer, excess[idx], other))
+    return excess
+
+
 PHENOTYPE_MARGIN = 0.02  # a phenotype is optimised from at least this far inside [0, 1] (see phenotype_angles)
 
 
@@ -119,10 +191,9 @@ class _Problem:
         self.trans = t(params.translation).clone().requires_grad_()
         self.full_offsets = None if params.offsets is None else np.array(params.offsets, np.float64)  # held, not fitted
         self.offsets = None if params.offsets is None else t(params.offsets if vertices is None else params.offsets[vertices])
-        lo, hi = limit_arrays()
-        self.lo, self.hi = t(np.where(np.isfinite(lo), lo, -1e9)), t(np.where(np.isfinite(hi), hi, 1e9))
+        self.box = limit_box(hinge=opts.elbow_hinge)
         groups = bone_groups()
-        self.rest_mask = torch.zeros(len(lo), 1, dtype=torch.float64)
+        self.rest_mask = torch.zeros(len(self.pose), 1, dtype=torch.float64)
         self.rest_mask[groups["rest"]] = 1.0
         self.groups = groups
         self.frame, self.info = params.frame, dict(params.info)
@@ -148,8 +219,7 @@ class _Problem:
 
     def prior(self):
         o = self.opts
-        excess = torch.relu(self.lo - self.pose) + torch.relu(self.pose - self.hi)
-        limits = o.limit_weight * excess[1:].square().sum()
+        limits = o.limit_weight * limit_excess(self.pose, self.box)[1:].sum()
         rest = o.rest_weight * (self.rest_mask * self.pose.square()).sum()
         pheno = o.phenotype_prior * (self.phenotype() - 0.5).square().sum()
         return limits + rest + pheno
