@@ -10,8 +10,8 @@ differentiable model (~9 ms per evaluation with the gradient on this CPU, ~6 ms 
 2. limbs: + the spine, neck, head, arms and legs (the bones with joint limits);
 3. everything: + hands, feet, toes and the rest, with a weak pull toward rest.
 
-The pose prior is a squared hinge outside the joint limits of :mod:`meshreg.poses` (an elbow: outside the nearer
-of that box and one about its own hinge, :data:`HINGE_LIMITS_DEG`); the
+The pose prior is a squared hinge outside the joint limits of :mod:`meshreg.poses` (with ``FitOptions.elbow_hinge``
+an elbow's outside the nearer of that box and one about its own hinge, :data:`HINGE_LIMITS_DEG`); the
 phenotype is bounded by construction (``0.5 + 0.5 sin u``, each fit starting ``PHENOTYPE_MARGIN``
 inside the bounds, where the gradient in u is not 0) with a weak pull toward the mean.
 A raw scan is registered first; the fit is then refined on the scan's surface (ICP rounds on
@@ -145,7 +145,7 @@ def limit_box(dtype=torch.float64, hinge: bool = False) -> tuple:
     none), then, with ``hinge``, the elbows' second box (:func:`hinge_limits`: (B,) indices, (B, 3, 3) frames, (B, 3)
     lower and upper bounds; without it, B = 0)."""
     lo, hi = limit_arrays()
-    idx, frames, h_lo, h_hi = hinge_limits() if hinge else (np.zeros(0, np.int64), np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros((0, 3)))
+    idx, frames, h_lo, h_hi = hinge_limits() if hinge else _hinge_limits(())
     t = lambda a: torch.as_tensor(np.asarray(a, np.float64), dtype=dtype)
     return (t(np.where(np.isfinite(lo), lo, -1e9)), t(np.where(np.isfinite(hi), hi, 1e9)), torch.as_tensor(idx), t(frames),
             t(h_lo), t(h_hi))
