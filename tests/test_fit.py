@@ -347,9 +347,9 @@ def _elbows_bent_as_hinges(deg: float):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_limit_excess_is_the_nearer_box_per_bone(anny, dtype):
-    """``limit_excess`` against a per-bone loop: the squared angles outside the box of :mod:`meshreg.poses`, and for
-    an elbow with ``hinge`` those of whichever box (that one or its own) is nearer; finite gradients at rest, on a
-    box's edge and where the two boxes tie."""
+    """``limit_excess`` against a per-bone loop: the squared angles outside the box of :mod:`meshreg.poses` (with
+    ``freed``, its wider boxes), and for an elbow with ``freed`` those of whichever box (that one or its own) is
+    nearer; finite gradients at rest, on a box's edge and where the two boxes tie."""
     from meshreg.anny_fit import hinge_limits, limit_arrays, limit_box, limit_excess
 
     rng = np.random.default_rng(0)
@@ -358,16 +358,17 @@ def test_limit_excess_is_the_nearer_box_per_bone(anny, dtype):
     out = lambda x, a, b: np.square(np.maximum(a - x, 0) + np.maximum(x - b, 0))
     for trial in range(5):
         pose = rng.normal(0, 0.8, lo.shape)
-        for hinge in (False, True):
-            got = limit_excess(torch.as_tensor(pose, dtype=dtype), limit_box(dtype, hinge)).numpy()
-            want = np.where(np.isfinite(lo), out(pose, lo, hi), 0.0)
-            if hinge:
+        for freed in (False, True):
+            got = limit_excess(torch.as_tensor(pose, dtype=dtype), limit_box(dtype, freed)).numpy()
+            b_lo, b_hi = limit_arrays(freed)
+            want = np.where(np.isfinite(b_lo), out(pose, b_lo, b_hi), 0.0)
+            if freed:
                 for k, j in enumerate(idx):
                     own = out(frames[k] @ pose[j], h_lo[k], h_hi[k])
                     want[j] = want[j] if want[j].sum() <= own.sum() else own
             np.testing.assert_allclose(got, want, rtol=1e-4 if dtype == torch.float32 else 1e-12, atol=1e-6)
     truth, _ = _elbows_bent_as_hinges(70.0)
-    assert limit_excess(torch.as_tensor(truth.pose), limit_box(hinge=True))[idx].sum() == 0  # inside its own box
+    assert limit_excess(torch.as_tensor(truth.pose), limit_box(freed=True))[idx].sum() == 0  # inside its own box
     assert limit_excess(torch.as_tensor(truth.pose))[idx].sum() > np.deg2rad(20) ** 2  # past the other's z
     edge = np.zeros_like(lo)
     edge[idx] = h_hi[:, :1] * frames[:, 0]  # on the own box's edge (flexion)
@@ -379,18 +380,60 @@ def test_limit_excess_is_the_nearer_box_per_bone(anny, dtype):
         assert torch.isfinite(p.grad).all()
 
 
+def test_freed_limits_are_wider_where_given_and_mirrored(anny):
+    """``limit_arrays(freed=True)``: the boxes of :data:`FREED_LIMITS_DEG` contain those of :mod:`meshreg.poses`,
+    differ only on the bones it names, and the right side is the left's mirror (y and z negated and swapped)."""
+    from meshreg import body
+    from meshreg.anny_fit import FREED_LIMITS_DEG, limit_arrays
+
+    labels = body.bone_labels()
+    lo, hi = limit_arrays()
+    f_lo, f_hi = limit_arrays(freed=True)
+    assert (f_lo <= lo).all() and (f_hi >= hi).all()
+    named = [labels.index(b) for b in FREED_LIMITS_DEG] + [labels.index(b[:-2] + ".R") for b in FREED_LIMITS_DEG if b.endswith(".L")]
+    other = np.setdiff1d(np.arange(len(labels)), named)
+    assert np.array_equal(f_lo[other], lo[other]) and np.array_equal(f_hi[other], hi[other])
+    assert ((f_lo[named] < lo[named]) | (f_hi[named] > hi[named])).any(1).all()
+    for bone in (b for b in FREED_LIMITS_DEG if b.endswith(".L")):
+        left, right = labels.index(bone), labels.index(bone[:-2] + ".R")
+        np.testing.assert_array_equal(f_lo[right], [f_lo[left, 0], -f_hi[left, 1], -f_hi[left, 2]])
+        np.testing.assert_array_equal(f_hi[right], [f_hi[left, 0], -f_lo[left, 1], -f_lo[left, 2]])
+
+
 def test_an_elbow_bent_as_a_hinge_is_fitted_in_its_own_box(anny):
     """Elbows flexed 70 degrees about their own hinge (as a human elbow bends; outside the box of
     :mod:`meshreg.poses`, whose z it leaves by 27 degrees) are fitted from their exact correspondences with
-    ``elbow_hinge``; without it the fit stays in the box and misses them (1.9 mm V2V over the whole body)."""
+    ``freed_limits``; without it the fit stays in the box and misses them (1.9 mm V2V over the whole body)."""
     from meshreg.anny_fit import FitOptions, fit_correspondences
 
     truth, idx = _elbows_bent_as_hinges(70.0)
     target = truth.vertices(canonical=True)
     v2v_mm = lambda p: np.linalg.norm(p.vertices(canonical=True) - target, axis=1).mean() * 1000
-    free = fit_correspondences(target, init=truth, opts=FitOptions(elbow_hinge=True))
+    free = fit_correspondences(target, init=truth, opts=FitOptions(freed_limits=True))
     boxed = fit_correspondences(target, init=truth)
     assert v2v_mm(free) < 0.1 and v2v_mm(boxed) > 1.0, (v2v_mm(free), v2v_mm(boxed))  # measured 0.00 and 1.88
+
+
+@pytest.mark.parametrize("stance", ["hands_on_hips", "bending"])
+def test_an_aimed_stance_is_fitted_in_the_freed_limits(anny, stance):
+    """An aimed stance of :mod:`meshreg.poses` whose shoulders (hands on hips: 27 degrees past the box's x) or
+    spine (bending) leave the box of :mod:`meshreg.poses` is fitted from its exact correspondences with
+    ``freed_limits``; in the box the fit misses it by millimetres (measured 0.00 against 2.83 mm, bending 0.00 against
+    3.74)."""
+    from meshreg import body
+    from meshreg.anny_fit import FitOptions, fit_correspondences
+    from meshreg.anny_params import AnnyParams
+    from meshreg.poses import stance_angles
+
+    labels = body.bone_labels()
+    truth = AnnyParams.neutral()
+    for bone, rv in stance_angles(stance, truth.phenotype).items():
+        truth.pose[labels.index(bone)] = rv
+    target = truth.vertices(canonical=True)
+    v2v_mm = lambda p: np.linalg.norm(p.vertices(canonical=True) - target, axis=1).mean() * 1000
+    free = fit_correspondences(target, init=truth, opts=FitOptions(freed_limits=True))
+    boxed = fit_correspondences(target, init=truth)
+    assert v2v_mm(free) < 0.5 and v2v_mm(boxed) > 2.0, (v2v_mm(free), v2v_mm(boxed))
 
 
 def test_repose_keeps_the_fitted_shape(anny):

@@ -10,8 +10,9 @@ differentiable model (~9 ms per evaluation with the gradient on this CPU, ~6 ms 
 2. limbs: + the spine, neck, head, arms and legs (the bones with joint limits);
 3. everything: + hands, feet, toes and the rest, with a weak pull toward rest.
 
-The pose prior is a squared hinge outside the joint limits of :mod:`meshreg.poses` (with ``FitOptions.elbow_hinge``
-an elbow's outside the nearer of that box and one about its own hinge, :data:`HINGE_LIMITS_DEG`); the
+The pose prior is a squared hinge outside the joint limits of :mod:`meshreg.poses` (with ``FitOptions.freed_limits``
+the shoulders', spine's and hips' outside wider boxes, :data:`FREED_LIMITS_DEG`, and an elbow's outside the nearer of
+its box and one about its own hinge, :data:`HINGE_LIMITS_DEG`); the
 phenotype is bounded by construction (``0.5 + 0.5 sin u``, each fit starting ``PHENOTYPE_MARGIN``
 inside the bounds, where the gradient in u is not 0) with a weak pull toward the mean.
 A raw scan is registered first; the fit is then refined on the scan's surface (ICP rounds on
@@ -64,7 +65,7 @@ class FitOptions:
     scan_keep_curvature: bool = False  # scan refinement: L-BFGS keeps its curvature pairs from round to round (the hybrid: full scans)
     scan_unseen_rest: float = 0.0  # scan refinement: pull toward rest (per rad^2) of the bones whose vertices the scan barely matches
     scan_drop_border: bool = False  # scan refinement: a body vertex beyond the scan's border (a cut, a hole's rim) is not matched to it
-    elbow_hinge: bool = False  # the elbows may also bend within a box about their own hinge (HINGE_LIMITS_DEG; the hybrid: its last refinement)
+    freed_limits: bool = False  # wider joint limits (FREED_LIMITS_DEG), the elbows also within a box about their own hinge (HINGE_LIMITS_DEG); the hybrid: its last refinement
 
     def as_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
@@ -81,15 +82,16 @@ def bone_groups() -> dict:
     return {"limbs": np.array(sorted(limited)), "rest": np.array(others)}
 
 
-def limit_arrays():
-    """(J, 3) lower and upper limits in radians (+-inf where a bone has none)."""
+def limit_arrays(freed: bool = False):
+    """(J, 3) lower and upper limits in radians (+-inf where a bone has none); with ``freed``, the wider boxes of
+    :data:`FREED_LIMITS_DEG` where it has them."""
     from meshreg import body
     from meshreg.poses import mirrored_limits
 
     labels = body.bone_labels()
     lo = np.full((len(labels), 3), -np.inf)
     hi = np.full((len(labels), 3), np.inf)
-    for b, lims in mirrored_limits().items():
+    for b, lims in mirrored_limits(FREED_LIMITS_DEG if freed else None).items():
         if b in labels:
             i = labels.index(b)
             lo[i], hi[i] = np.deg2rad([l[0] for l in lims]), np.deg2rad([l[1] for l in lims])
@@ -98,12 +100,25 @@ def limit_arrays():
 
 # The elbow's second box of limits, about its own axes at rest, degrees: flexion about its hinge (0: Anny's rest
 # bend of ~42 degrees; -42 straight), twist about the forearm, sideways about their normal (the rows of
-# :func:`hinge_limits`' frames). With ``FitOptions.elbow_hinge`` a pose is penalised by the nearer of its two boxes.
+# :func:`hinge_limits`' frames). With ``FitOptions.freed_limits`` a pose is penalised by the nearer of its two boxes.
 # The box of :mod:`meshreg.poses` (which the pose sampler draws from) is about Anny's x axis, 48 degrees from the bent
 # rest elbow's hinge: in it an elbow can neither straighten nor flex as a human one does past ~30 degrees (its z
 # leaves +-20). Measured on four aimed stances (:data:`meshreg.poses.AIMED_STANCES`), Anny fitted to the exact
 # correspondences from the truth: 4.0-5.4 mm V2V in that box alone, 1.3-4.1 with both (BENCHMARKS "Session 43").
 HINGE_LIMITS_DEG = {"lowerarm01": ((-45, 110), (-30, 30), (-10, 10))}
+# With ``FitOptions.freed_limits``, wider boxes (degrees, as :data:`meshreg.poses.JOINT_LIMITS_DEG`: the left side and
+# the centre) for the shoulders, the spine and the hips. The box of :mod:`meshreg.poses` keeps the eight aimed stances'
+# shoulders 15-30 degrees short (arms crossed, hands on hips or behind the head, reaching up), their bent spine and a
+# lunge's trailing hip: Anny fitted to the exact correspondences from the truth, 1.3-4.3 mm V2V with the elbows'
+# second box alone, 0.2-0.6 with these too (BENCHMARKS "Session 44").
+FREED_LIMITS_DEG = {
+    "upperarm01.L": ((-155, 75), (-135, 60), (-85, 85)),
+    "spine01": ((-28, 35), (-8, 8), (-10, 10)),
+    "spine02": ((-28, 35), (-8, 8), (-10, 10)),
+    "spine03": ((-28, 35), (-8, 8), (-10, 10)),
+    "spine04": ((-25, 30), (-5, 5), (-8, 8)),
+    "upperleg01.L": ((-90, 45), (-40, 10), (-30, 30)),
+}
 
 
 def hinge_limits():
@@ -140,12 +155,12 @@ def _hinge_limits(items: tuple):
             np.array(hi).reshape(-1, 3))
 
 
-def limit_box(dtype=torch.float64, hinge: bool = False) -> tuple:
+def limit_box(dtype=torch.float64, freed: bool = False) -> tuple:
     """The joint limits as tensors for :func:`limit_excess`: (J, 3) lower and upper bounds (+-1e9 where a bone has
-    none), then, with ``hinge``, the elbows' second box (:func:`hinge_limits`: (B,) indices, (B, 3, 3) frames, (B, 3)
-    lower and upper bounds; without it, B = 0)."""
-    lo, hi = limit_arrays()
-    idx, frames, h_lo, h_hi = hinge_limits() if hinge else _hinge_limits(())
+    none; with ``freed``, :func:`limit_arrays`' wider boxes), then, with ``freed``, the elbows' second box
+    (:func:`hinge_limits`: (B,) indices, (B, 3, 3) frames, (B, 3) lower and upper bounds; without it, B = 0)."""
+    lo, hi = limit_arrays(freed)
+    idx, frames, h_lo, h_hi = hinge_limits() if freed else _hinge_limits(())
     t = lambda a: torch.as_tensor(np.asarray(a, np.float64), dtype=dtype)
     return (t(np.where(np.isfinite(lo), lo, -1e9)), t(np.where(np.isfinite(hi), hi, 1e9)), torch.as_tensor(idx), t(frames),
             t(h_lo), t(h_hi))
@@ -191,7 +206,7 @@ class _Problem:
         self.trans = t(params.translation).clone().requires_grad_()
         self.full_offsets = None if params.offsets is None else np.array(params.offsets, np.float64)  # held, not fitted
         self.offsets = None if params.offsets is None else t(params.offsets if vertices is None else params.offsets[vertices])
-        self.box = limit_box(hinge=opts.elbow_hinge)
+        self.box = limit_box(freed=opts.freed_limits)
         groups = bone_groups()
         self.rest_mask = torch.zeros(len(self.pose), 1, dtype=torch.float64)
         self.rest_mask[groups["rest"]] = 1.0

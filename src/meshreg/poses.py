@@ -28,10 +28,11 @@ JOINT_LIMITS_DEG = {
 }
 
 
-def mirrored_limits() -> dict:
-    """JOINT_LIMITS_DEG with the right side added (y and z mirrored)."""
+def mirrored_limits(overrides: dict | None = None) -> dict:
+    """JOINT_LIMITS_DEG, updated by ``overrides`` (the same form: the left side and the centre), with the right side
+    added (y and z mirrored)."""
     out = {}
-    for bone, (lx, ly, lz) in JOINT_LIMITS_DEG.items():
+    for bone, (lx, ly, lz) in {**JOINT_LIMITS_DEG, **(overrides or {})}.items():
         out[bone] = (lx, ly, lz)
         if bone.endswith(".L"):
             mir = lambda r: (-r[1], -r[0])
