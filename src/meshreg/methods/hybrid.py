@@ -69,14 +69,15 @@
    Where the head's or a limb's reset explains the view about as well as the best (``SINGLE_VIEW_TIE``), the one taking
    the body farthest toward rest is kept: the view does not see where an unseen arm is, and an arm fitted onto the
    head's points or raised out of sight was the worst views' error (dev 6231: its left hand 481 mm off; 72.4 -> 31.5 mm).
-   On a full scan the repaired body is then refined ``FREED_ROUNDS`` rounds more in wider joint limits
+   The repaired body (of a full scan or a single view) is then refined ``FREED_ROUNDS`` rounds more in wider joint limits
    (:func:`limits_freed`, ``FitOptions.freed_limits``): its elbows free to bend within a second box about their own
    hinge (the box of :mod:`meshreg.poses` cannot flex an elbow as a human one bends past ~30 degrees), its shoulders,
    spine and hips in wider boxes; kept if it explains the scan better (measured on the 16 aimed stances: the elbows'
    box alone, arms crossed 4.26 -> 2.24 and 4.12 -> 2.36 mm, hands on hips 4.14 -> 2.72; the same 8 rounds in the
    box of :mod:`meshreg.poses` 4.26, 4.04, 4.08; BENCHMARKS "Session 43"; with the wider boxes too, mean 3.33 -> 3.01
-   mm, "Session 44"). Only there: in every fit the elbows' wider box let LVD's start fold an elbow onto the body
-   (arms crossed 4.26 -> 33.78 mm).
+   mm, "Session 44"; on single views, judged by ``view_score``: single 13.19 -> 12.91, stance views 30.22 -> 29.53,
+   "Session 44"). Only there: in every fit the elbows' wider box let LVD's start fold an elbow onto the body (arms
+   crossed 4.26 -> 33.78 mm).
 5. NICP, started from that posed body with its stiffest levels skipped, brings it onto the surface.
 6. If even the best body explains the scan badly (``FALLBACK_SCORE``), or the fitted pose is
    close to rest (``MILD_POSE_DEG``: there NICP alone from the rest template needs no twist of
@@ -144,7 +145,7 @@ FULL_SCAN_REFINEMENT = dict(scan_rounds=24, scan_plane_both=True, scan_sigma_sta
 # single views' refinement: preconditioned (measured on 24 single views: mean 25.3 -> 22.7 mm, median 20.1 -> 15.6,
 # 18 better / 5 worse, BENCHMARKS "Session 18"), 20 rounds instead of 12 (mean 23.4 -> 21.5, 17 better / 4 worse, "Session 22")
 SINGLE_VIEW_REFINEMENT = dict(scan_precondition=True, scan_rounds=20)
-FREED_ROUNDS = 8  # the repaired full-scan body's last refinement, in wider joint limits (limits_freed)
+FREED_ROUNDS = 8  # the repaired body's last refinement, in wider joint limits (limits_freed)
 QUICK_REFINEMENT = dict(scan_plane_both=False, scan_sigma_start=0.0, scan_reach_start=0.0)  # the repair's ranking: matched as before (preconditioned too)
 VIEWS = ((0.0,), (180.0,), (180.0, 90.0, 270.0))  # degrees about the vertical, tried in turn while the fit is poor
 
@@ -525,7 +526,7 @@ def check_swaps(params, score: float, target, opts, deadline, judge, head: bool)
 
 
 def limits_freed(params, score: float, target, opts, deadline, judge):
-    """The repaired body of a full scan refined ``FREED_ROUNDS`` more rounds in wider joint limits
+    """The repaired body refined ``FREED_ROUNDS`` more rounds in wider joint limits
     (``FitOptions.freed_limits``: the elbows free to bend about their own hinge too, the shoulders, spine and hips in
     wider boxes), the matching not annealed; kept if ``judge`` scores it lower than ``score``. Returns (params, score);
     ``params.info["freed_limits"]`` says which."""
@@ -727,7 +728,7 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
         else:
             params, body_score, repairs = check_swaps(params, body_score, target, fo, deadline, judge, head)
         timings["limb_repair" if limbs else "head_repair" if head else "swap_check"] = time.perf_counter() - t
-        if not partial and FREED_ROUNDS:
+        if FREED_ROUNDS:
             t = time.perf_counter()
             params, body_score = limits_freed(params, body_score, target, fo, deadline, judge)
             timings["freed_limits"] = time.perf_counter() - t
