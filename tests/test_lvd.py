@@ -497,6 +497,36 @@ def test_exchange_stage_unfolds_an_arm_fitted_as_its_mirror_v():
     assert err(fixed) < 0.05 and err(fixed) < 0.15 * err(wrong) and score < s_wrong, (err(fixed), err(wrong), score, s_wrong)
 
 
+
+def test_both_arms_fitted_as_mirror_vs_are_exchanged_in_the_local_passes():
+    """Hands on hips with both arms fitted as their mirror "V"s (held-out 10944: both exchanges quick-ranked better than
+    the body, and the one pass of the limb stages kept one: 49.75 mm, the left hand 293 mm off): a stage keeps one move a
+    pass, so the swap check's limb stages run ``LOCAL_PASSES`` passes, the second exchanging the other arm."""
+    from meshreg import anny_fit, body, poses
+    from meshreg.anny_params import AnnyParams
+    from meshreg.api import fit_score
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+
+    opts = anny_fit.FitOptions(iters=(10, 20, 30), scan_rounds=6)
+    labels = body.bone_labels()
+    truth_p = AnnyParams.neutral()
+    for bone, rv in poses.stance_angles("hands_on_hips", truth_p.phenotype).items():
+        truth_p.pose[labels.index(bone)] = rv
+    truth = truth_p.vertices(canonical=True)
+    scan = _vertex_scan(truth)
+    wrong = truth_p
+    for name in hybrid.EXCHANGES:  # both arms' mirror Vs
+        wrong = hybrid.exchange_move(wrong, name, opts, Deadline())
+    wrong = anny_fit.refine_to_scan(wrong, scan.points, None, None, opts, Deadline(), scan.normals)
+    arms = np.isin(body.vertex_sided_parts(), [body.SIDED_PART_NAMES.index(n) for n in ("left arm", "left hand", "right arm", "right hand")])
+    err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1)[arms].mean()
+    s_wrong = fit_score(wrong.vertices(canonical=True), scan.points)
+    one = hybrid.repair_limbs(wrong, s_wrong, scan, opts, Deadline(), (hybrid.EXCHANGES,), 1)
+    both = hybrid.repair_limbs(wrong, s_wrong, scan, opts, Deadline(), (hybrid.EXCHANGES,), hybrid.LOCAL_PASSES)
+    assert hybrid.LOCAL_PASSES >= 2 and len(one[2]) == 1 and sorted(both[2]) == sorted(hybrid.EXCHANGES), (one[2], both[2])
+    assert err(wrong) > 0.08 and err(both[0]) < 0.05 and err(both[0]) < 0.5 * err(one[0]), (err(wrong), err(one[0]), err(both[0]))
+
 def test_a_body_leaving_a_limbs_worth_of_points_unexplained_gets_the_limb_stages(monkeypatch):
     """Held-out arms crossed 10100 (a mesh scan, ``heldout_combo.py --set stances`` as in session 41, its elbows bent
     sideways: ``poses.HINGED`` empty), refined: its right forearm lies folded onto the face, the hand 184 mm off, yet the

@@ -203,10 +203,14 @@ EXCHANGE_CHAIN = {EXCHANGES[0]: ("upperarm01.L", "lowerarm01.L", "wrist.L"),
 EXCHANGE_MIN_BEND_DEG = 60.0  # ... tried only on an arm the fit bends at least this far (a straight arm exchanged is itself)
 STAGES = ((FLIP, UPPER_FLIP), SWAPS, RESETS, EXCHANGES, REACHES, HEAD_STAGE)
 # a full scan's body under REPAIR_SCORE that still leaves more than this share of the scan's points unexplained after the swap
-# check (:func:`unexplained_mask`) gets the repair's limb stages, LOCAL_STAGES, one pass (held-out arms crossed 10100, BENCHMARKS
+# check (:func:`unexplained_mask`) gets the repair's limb stages, LOCAL_STAGES, LOCAL_PASSES passes (held-out arms crossed 10100, BENCHMARKS
 # "Session 41")
 UNEXPLAINED_REPAIR_SHARE = 0.003
 LOCAL_STAGES = (RESETS, EXCHANGES, REACHES)
+# ... in up to this many passes: a stage keeps one move a pass, and both arms of hands on hips can be fitted as mirror "V"s
+# (held-out hands on hips 10944: both exchanges quick-ranked better than the body, one kept in one pass: 49.75 mm, the left
+# hand 293 mm off; two passes: 11.04 mm; a third kept nothing)
+LOCAL_PASSES = 2
 # the single views' repair: the facing flipped (a body fitted facing the other way: fresh single view 9406 385.8 -> 8.2 mm,
 # BENCHMARKS "Session 39"), the head at rest, the forearms and arms at rest, the reaches
 SINGLE_VIEW_STAGES = ((FLIP,), (HEAD_RESET,), SINGLE_VIEW_RESETS, REACHES)
@@ -519,7 +523,7 @@ def check_swaps(params, score: float, target, opts, deadline, judge, head: bool)
     # a forearm fitted onto another part (held-out arms crossed 10100: the right hand on the face, 184 mm off, the body
     # scoring 8.8 mm) leaves its own points unexplained, which the score, a mean, barely sees
     if unexplained_mask(params.vertices(canonical=True), target.points).mean() > UNEXPLAINED_REPAIR_SHARE:
-        params, score, more = repair_limbs(params, score, target, opts, deadline, LOCAL_STAGES, 1, judge, slack=REPAIR_SLACK,
+        params, score, more = repair_limbs(params, score, target, opts, deadline, LOCAL_STAGES, LOCAL_PASSES, judge, slack=REPAIR_SLACK,
                                            min_gain=REPAIR_MIN_GAIN)
         kept = kept + more
     return params, score, kept
@@ -535,8 +539,8 @@ def limits_freed(params, score: float, target, opts, deadline, judge):
     s = judge(polished.vertices(canonical=True))
     kept = s < score
     out, best = (polished, s) if kept else (params, score)
-    out.info["freed_limits"] = {"score_before": round(score, 5), "score_after": round(s, 5), "kept": bool(kept)}
-    return out, best
+    said = {"score_before": round(score, 5), "score_after": round(s, 5), "kept": bool(kept)}
+    return dataclasses.replace(out, info={**out.info, "freed_limits": said}), best  # the caller's body untouched
 
 
 def unexplained_mask(vertices: np.ndarray, points: np.ndarray) -> np.ndarray:
