@@ -1061,3 +1061,35 @@ def test_swap_check_refines_a_nearly_as_good_swap_on_a_poor_body(monkeypatch):
         assert all(c[0] != hybrid.LOCAL_STAGES for c in calls), calls
         assert calls[0] == ((hybrid.SWAPS,), slack, gain), calls
         assert ((hybrid.HEAD_STAGE,), 1.0, 0.0) in calls if head else all(c[0] != (hybrid.HEAD_STAGE,) for c in calls)
+
+
+def test_a_phenotype_stuck_in_a_local_minimum_is_restarted_from_the_mean():
+    """Held-out walking mesh 11002: a child (age 0.14, height 0.81) fitted as a short old adult (age 0.87, height and
+    weight 0) scored 14.2 mm before NICP and 16.7 mm V2V after it. Refined from that phenotype on its own vertices, the body
+    stays 16 mm off, still old; :func:`phenotype_restarted` refines it from the mean phenotype, the pose kept, and keeps the
+    better."""
+    import dataclasses
+
+    from meshreg import anny_fit, body, poses
+    from meshreg.anny_params import AnnyParams
+    from meshreg.api import fit_score
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+
+    opts = anny_fit.FitOptions(iters=hybrid.FIT_ITERS, **hybrid.FULL_SCAN_REFINEMENT)  # the restart needs the annealing
+    labels = body.bone_labels()
+    truth_p = AnnyParams.neutral()
+    truth_p.phenotype = np.array([0.5554, 0.1373, 0.6242, 0.2969, 0.8091, 0.7541])
+    for bone, rv in poses.stance_angles("walking", truth_p.phenotype).items():
+        truth_p.pose[labels.index(bone)] = rv
+    truth = truth_p.vertices(canonical=True)
+    scan = _vertex_scan(truth)
+    wrong = dataclasses.replace(truth_p, phenotype=np.array([1.0, 0.8676, 0.5802, 0.0, 0.0, 0.3552]), pose=truth_p.pose.copy())
+    wrong = anny_fit.refine_to_scan(wrong, scan.points, None, None, opts, Deadline(), scan.normals)
+    judge = lambda v: fit_score(v, scan.points)
+    err = lambda p: np.linalg.norm(p.vertices(canonical=True) - truth, axis=1).mean()
+    s_wrong = judge(wrong.vertices(canonical=True))
+    fixed, s, kept = hybrid.phenotype_restarted(wrong, s_wrong, scan, opts, Deadline(), judge)
+    # measured: 15.9 mm off, scoring 10.9 mm (the truth 0.0); restarted 1.0 mm off, 3.1 mm, age 0.16 and height 0.73
+    assert err(wrong) > 0.01 and fixed.phenotype[1] < 0.3 < wrong.phenotype[1], (err(wrong), wrong.phenotype, fixed.phenotype)
+    assert kept and s < 0.5 * s_wrong and err(fixed) < 0.2 * err(wrong), (err(wrong), err(fixed), s_wrong, s)

@@ -69,6 +69,9 @@
    Where the head's or a limb's reset explains the view about as well as the best (``SINGLE_VIEW_TIE``), the one taking
    the body farthest toward rest is kept: the view does not see where an unseen arm is, and an arm fitted onto the
    head's points or raised out of sight was the worst views' error (dev 6231: its left hand 481 mm off; 72.4 -> 31.5 mm).
+   A full scan's repaired body that still scores above ``PHENOTYPE_RESTART_RELATIVE`` times what a perfect fit of it
+   would (:func:`body_relative`) is refined again from the mean phenotype, its pose kept (:func:`phenotype_restarted`:
+   a child fitted as a short old adult, held-out walking mesh 11002, 16.69 -> 1.40 mm; BENCHMARKS "Session 45").
    The repaired body (of a full scan or a single view) is then refined ``FREED_ROUNDS`` rounds more in wider joint limits
    (:func:`limits_freed`, ``FitOptions.freed_limits``): its elbows free to bend within a second box about their own
    hinge (the box of :mod:`meshreg.poses` cannot flex an elbow as a human one bends past ~30 degrees), its shoulders,
@@ -146,6 +149,9 @@ FULL_SCAN_REFINEMENT = dict(scan_rounds=24, scan_plane_both=True, scan_sigma_sta
 # 18 better / 5 worse, BENCHMARKS "Session 18"), 20 rounds instead of 12 (mean 23.4 -> 21.5, 17 better / 4 worse, "Session 22")
 SINGLE_VIEW_REFINEMENT = dict(scan_precondition=True, scan_rounds=20)
 FREED_ROUNDS = 8  # the repaired body's last refinement, in wider joint limits (limits_freed)
+# a full scan's repaired body scoring above this multiple of a perfect fit's score (api.perfect_fit) is refined again from the
+# mean phenotype, the pose kept, and the better kept (phenotype_restarted)
+PHENOTYPE_RESTART_RELATIVE = 1.1
 QUICK_REFINEMENT = dict(scan_plane_both=False, scan_sigma_start=0.0, scan_reach_start=0.0)  # the repair's ranking: matched as before (preconditioned too)
 VIEWS = ((0.0,), (180.0,), (180.0, 90.0, 270.0))  # degrees about the vertical, tried in turn while the fit is poor
 
@@ -529,6 +535,28 @@ def check_swaps(params, score: float, target, opts, deadline, judge, head: bool)
     return params, score, kept
 
 
+def body_relative(params, score: float, points: np.ndarray) -> float:
+    """A full scan's body's ``score`` (its raw ``fit_score``, m) less the sparse-scan excess, over what a perfect fit of
+    that body scores on ``points`` (N, 3): :func:`meshreg.api.fit_quality`'s ``body_score_mm`` relative to its
+    ``perfect_fit_mm``, here on the body itself."""
+    from meshreg.api import _scan_index, perfect_fit
+
+    perfect, _ = perfect_fit(params.vertices(canonical=True), points)
+    return 1000.0 * (score - _scan_index(points)[1]) / max(perfect, 1e-9)
+
+
+def phenotype_restarted(params, score: float, target, opts, deadline, judge):
+    """The body refined again (fully) from the mean phenotype, its pose kept; kept if it explains the scan better by
+    ``REPAIR_MIN_GAIN``. Returns (params, score, kept). A fit from LVD's start can end its phenotype in a local minimum
+    (a child fitted as a short old adult at age 0.87, height 0 and weight 0, against the truth's 0.14, 0.81 and 0.30)."""
+    start = dataclasses.replace(params, phenotype=np.full_like(params.phenotype, 0.5), pose=params.pose.copy())
+    full = refined_on_scan(start, target, opts, deadline)
+    s = judge(full.vertices(canonical=True))
+    if s < (1.0 - REPAIR_MIN_GAIN) * score:
+        return full, s, True
+    return params, score, False
+
+
 def limits_freed(params, score: float, target, opts, deadline, judge):
     """The repaired body refined ``FREED_ROUNDS`` more rounds in wider joint limits
     (``FitOptions.freed_limits``: the elbows free to bend about their own hinge too, the shoulders, spine and hips in
@@ -732,6 +760,11 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
         else:
             params, body_score, repairs = check_swaps(params, body_score, target, fo, deadline, judge, head)
         timings["limb_repair" if limbs else "head_repair" if head else "swap_check"] = time.perf_counter() - t
+        if not partial and body_relative(params, body_score, target.points) > PHENOTYPE_RESTART_RELATIVE:
+            t = time.perf_counter()
+            params, body_score, restarted = phenotype_restarted(params, body_score, target, fo, deadline, judge)
+            repairs = repairs + (["phenotype restarted from the mean"] if restarted else [])
+            timings["phenotype_restart"] = time.perf_counter() - t
         if FREED_ROUNDS:
             t = time.perf_counter()
             params, body_score = limits_freed(params, body_score, target, fo, deadline, judge)
