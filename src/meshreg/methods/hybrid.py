@@ -35,7 +35,8 @@
    reset); where none is kept and the body scores above ``HEAD_REPAIR_SCORE``, the resets of its limbs
    turned far from rest (``RESET_MIN_DEG``) are tried on it; where the body then still leaves a limb's worth of the
    scan's points unexplained (``UNEXPLAINED_REPAIR_SHARE``), the repair's resets, exchanges and reaches
-   (``LOCAL_STAGES``: a forearm fitted onto the face scored 8.8 mm; BENCHMARKS "Session 41").
+   (``LOCAL_STAGES``, up to ``LOCAL_PASSES`` passes: a forearm fitted onto the face scored 8.8 mm; BENCHMARKS "Session 41";
+   both arms fitted as mirror "V"s, one exchanged a pass, "Session 45").
    If the refined body still explains a full
    scan poorly (``REPAIR_SCORE``), it is repaired
    (:func:`repair_limbs`): first the facing flipped (``FLIP``: LVD's gross failures on wide poses
@@ -495,7 +496,7 @@ def check_swaps(params, score: float, target, opts, deadline, judge, head: bool)
     the repair: a body fitted front-to-back can explain a scan as well as 14.2 mm, against 10.6 flipped;
     measured on a cut scan, 198.8 -> 52.1 mm V2V, BENCHMARKS "Session 24"); then, where the body still leaves more than
     ``UNEXPLAINED_REPAIR_SHARE`` of the scan's points unexplained (:func:`unexplained_mask`), the repair's limb stages
-    (``LOCAL_STAGES``, one pass, refined fully within ``REPAIR_SLACK``, kept by ``REPAIR_MIN_GAIN``: held-out arms crossed
+    (``LOCAL_STAGES``, ``LOCAL_PASSES`` passes, refined fully within ``REPAIR_SLACK``, kept by ``REPAIR_MIN_GAIN``: held-out arms crossed
     10100, 28.18 -> 2.58 mm, "Session 41"). Returns (params, score, moves kept)."""
     before = (params, score)
     # a body explaining the scan poorly (above HEAD_REPAIR_SCORE): a swap quick-ranked within REPAIR_SLACK is refined fully
