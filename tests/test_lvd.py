@@ -527,6 +527,38 @@ def test_both_arms_fitted_as_mirror_vs_are_exchanged_in_the_local_passes():
     assert hybrid.LOCAL_PASSES >= 2 and len(one[2]) == 1 and sorted(both[2]) == sorted(hybrid.EXCHANGES), (one[2], both[2])
     assert err(wrong) > 0.08 and err(both[0]) < 0.05 and err(both[0]) < 0.5 * err(one[0]), (err(wrong), err(one[0]), err(both[0]))
 
+def test_an_exchanged_arms_bent_wrist_is_put_at_rest():
+    """Held-out hands on hips 11026: both arms exchanged by the repair, the left hand left bent onto the hip (80 mm off,
+    18.85 mm V2V). :func:`hands_rested` puts the hand of an exchanged arm at rest and refines the body fully, kept only if it
+    explains the scan better; the hand of an arm not exchanged is not tried."""
+    from meshreg import anny_fit, body, poses
+    from meshreg.anny_params import AnnyParams
+    from meshreg.api import fit_score
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+
+    opts = anny_fit.FitOptions(iters=hybrid.FIT_ITERS, **hybrid.FULL_SCAN_REFINEMENT)  # as the hybrid refines a full scan
+    labels = body.bone_labels()
+    truth_p = AnnyParams.neutral()
+    for bone, rv in poses.stance_angles("hands_on_hips", truth_p.phenotype).items():
+        truth_p.pose[labels.index(bone)] = rv
+    truth = truth_p.vertices(canonical=True)
+    scan = _vertex_scan(truth)
+    bent = dataclasses.replace(truth_p, pose=truth_p.pose.copy())
+    bent.pose[labels.index("wrist.L")] = (0.0, 0.0, 1.4)  # the left hand bent 80 degrees (refined fully, this scan of
+    # the body's own vertices straightens it itself: the test is of the stage, not of the refinement)
+    hand = body.vertex_sided_parts() == body.SIDED_PART_NAMES.index("left hand")
+    err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1)[hand].mean()
+    judge = lambda v: fit_score(v, scan.points)
+    s_bent = judge(bent.vertices(canonical=True))
+    rested, s, kept = hybrid.hands_rested(bent, s_bent, scan, opts, Deadline(), judge, ["arm.L elbow and hand exchanged"])
+    assert kept == ["hand.L at rest"] and s < s_bent, (kept, s, s_bent)
+    assert err(bent) > 0.03 and err(rested) < 0.3 * err(bent), (err(bent), err(rested))
+    other = hybrid.hands_rested(bent, s_bent, scan, opts, Deadline(), judge, ["arm.R elbow and hand exchanged", "legs swapped"])
+    assert "hand.L at rest" not in other[2], other[2]  # only the exchanged arm's hand is put at rest
+    assert hybrid.hands_rested(bent, s_bent, scan, opts, Deadline(), judge, ["legs swapped"])[0] is bent
+
+
 def test_a_body_leaving_a_limbs_worth_of_points_unexplained_gets_the_limb_stages(monkeypatch):
     """Held-out arms crossed 10100 (a mesh scan, ``heldout_combo.py --set stances`` as in session 41, its elbows bent
     sideways: ``poses.HINGED`` empty), refined: its right forearm lies folded onto the face, the hand 184 mm off, yet the

@@ -257,6 +257,14 @@ def perfect_fit(vertices: np.ndarray, points: np.ndarray) -> tuple[float, float]
     return float(PERFECT_EDGE * 1000.0 * edge + PERFECT_NOISE * noise), float(noise)
 
 
+def relative_score(vertices: np.ndarray, score: float, points: np.ndarray) -> float:
+    """A raw :func:`fit_score` (m) of the Anny body whose fit is ``vertices`` (V, 3) on points (N, 3), less what a
+    sparse scan adds (:func:`sampling_excess`), over what a perfect fit of that body scores (:func:`perfect_fit`):
+    :func:`fit_quality`'s ``relative_score`` for a score known already (the hybrid judges its bodies by it)."""
+    perfect, _ = perfect_fit(vertices, points)
+    return 1000.0 * (score - _scan_index(points)[1]) / max(perfect, 1e-9)
+
+
 def fit_quality(vertices: np.ndarray, points: np.ndarray, template_name: str, body_score: float | None = None,
                 partial: bool = False) -> dict:
     """The report's ``fit_quality``: ``fit_score_mm`` (:func:`fit_score`, canonical mm, less what a

@@ -71,7 +71,7 @@
    the body farthest toward rest is kept: the view does not see where an unseen arm is, and an arm fitted onto the
    head's points or raised out of sight was the worst views' error (dev 6231: its left hand 481 mm off; 72.4 -> 31.5 mm).
    A full scan's repaired body that still scores above ``PHENOTYPE_RESTART_RELATIVE`` times what a perfect fit of it
-   would (:func:`body_relative`) is refined again from the mean phenotype, its pose kept (:func:`phenotype_restarted`:
+   would (:func:`meshreg.api.relative_score`) is refined again from the mean phenotype, its pose kept (:func:`phenotype_restarted`:
    a child fitted as a short old adult, held-out walking mesh 11002, 16.69 -> 1.40 mm; BENCHMARKS "Session 45").
    The repaired body (of a full scan or a single view) is then refined ``FREED_ROUNDS`` rounds more in wider joint limits
    (:func:`limits_freed`, ``FitOptions.freed_limits``): its elbows free to bend within a second box about their own
@@ -208,6 +208,8 @@ EXCHANGES = ("arm.L elbow and hand exchanged", "arm.R elbow and hand exchanged")
 EXCHANGE_CHAIN = {EXCHANGES[0]: ("upperarm01.L", "lowerarm01.L", "wrist.L"),
                   EXCHANGES[1]: ("upperarm01.R", "lowerarm01.R", "wrist.R")}  # move -> (top, middle, end bone)
 EXCHANGE_MIN_BEND_DEG = 60.0  # ... tried only on an arm the fit bends at least this far (a straight arm exchanged is itself)
+# ... and where one was kept, that arm's hand put at rest after the repair, refined fully (hands_rested)
+EXCHANGE_HAND = {EXCHANGES[0]: "hand.L at rest", EXCHANGES[1]: "hand.R at rest"}
 STAGES = ((FLIP, UPPER_FLIP), SWAPS, RESETS, EXCHANGES, REACHES, HEAD_STAGE)
 # a full scan's body under REPAIR_SCORE that still leaves more than this share of the scan's points unexplained after the swap
 # check (:func:`unexplained_mask`) gets the repair's limb stages, LOCAL_STAGES, LOCAL_PASSES passes (held-out arms crossed 10100, BENCHMARKS
@@ -536,14 +538,25 @@ def check_swaps(params, score: float, target, opts, deadline, judge, head: bool)
     return params, score, kept
 
 
-def body_relative(params, score: float, points: np.ndarray) -> float:
-    """A full scan's body's ``score`` (its raw ``fit_score``, m) less the sparse-scan excess, over what a perfect fit of
-    that body scores on ``points`` (N, 3): :func:`meshreg.api.fit_quality`'s ``body_score_mm`` relative to its
-    ``perfect_fit_mm``, here on the body itself."""
-    from meshreg.api import _scan_index, perfect_fit
-
-    perfect, _ = perfect_fit(params.vertices(canonical=True), points)
-    return 1000.0 * (score - _scan_index(points)[1]) / max(perfect, 1e-9)
+def hands_rested(params, score: float, target, opts, deadline, judge, kept):
+    """After the repair: the hand of each arm whose elbow and hand were exchanged (``EXCHANGES`` in ``kept``) put at rest
+    (``EXCHANGE_HAND``) and the body refined fully, kept if it explains the scan better by ``REPAIR_MIN_GAIN``. The
+    exchange rebuilds the arm from where its elbow and hand were and leaves the wrist as it comes; the quick ranking of
+    the repair, on a subset of the vertices, barely sees a hand (held-out hands on hips 11026: both arms exchanged, the
+    left hand bent onto the hip, 80 mm off, 18.85 mm V2V; both hands at rest, 12.17). Returns (params, score, moves kept)."""
+    more = []
+    for exchange, hand in EXCHANGE_HAND.items():
+        if exchange not in kept:
+            continue
+        deadline.check("the hands at rest")
+        moved = limb_move(params, hand, opts, deadline, target.points)
+        if moved is None:
+            continue
+        full = refined_on_scan(moved, target, opts, deadline)
+        s = judge(full.vertices(canonical=True))
+        if s < (1.0 - REPAIR_MIN_GAIN) * score:
+            params, score, more = full, s, more + [hand]
+    return params, score, more
 
 
 def phenotype_restarted(params, score: float, target, opts, deadline, judge):
@@ -670,7 +683,7 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
     ``scan_keep_curvature`` on full scans; ``full_moves``: the repaired body is tried with the moves of
     :func:`moves_refined_fully` (None when none is kept)."""
     from meshreg import anny_fit, body
-    from meshreg.api import _nicp_pipeline, fit_score, run_nicp, view_score
+    from meshreg.api import _nicp_pipeline, fit_score, relative_score, run_nicp, view_score
 
     sided = one_sidedness(target.normals)
     partial = sided > PARTIAL_SIDEDNESS
@@ -761,11 +774,16 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
         else:
             params, body_score, repairs = check_swaps(params, body_score, target, fo, deadline, judge, head)
         timings["limb_repair" if limbs else "head_repair" if head else "swap_check"] = time.perf_counter() - t
-        if not partial and body_relative(params, body_score, target.points) > PHENOTYPE_RESTART_RELATIVE:
+        if not partial and relative_score(params.vertices(canonical=True), body_score, target.points) > PHENOTYPE_RESTART_RELATIVE:
             t = time.perf_counter()
             params, body_score, restarted = phenotype_restarted(params, body_score, target, fo, deadline, judge)
             repairs = repairs + (["phenotype restarted from the mean"] if restarted else [])
             timings["phenotype_restart"] = time.perf_counter() - t
+        if not partial and any(m in EXCHANGE_HAND for m in repairs):
+            t = time.perf_counter()
+            params, body_score, rested = hands_rested(params, body_score, target, fo, deadline, judge, repairs)
+            repairs = repairs + rested
+            timings["hands_rested"] = time.perf_counter() - t
         if FREED_ROUNDS:
             t = time.perf_counter()
             params, body_score = limits_freed(params, body_score, target, fo, deadline, judge)
