@@ -73,6 +73,9 @@
    A full scan's repaired body that still scores above ``PHENOTYPE_RESTART_RELATIVE`` times what a perfect fit of it
    would (:func:`meshreg.api.relative_score`) is refined again from the mean phenotype, its pose kept (:func:`phenotype_restarted`:
    a child fitted as a short old adult, held-out walking mesh 11002, 16.69 -> 1.40 mm; BENCHMARKS "Session 45").
+   Where the repair exchanged an arm's elbow and hand, that hand is then put at rest and the body refined fully, kept if
+   it explains the scan better by ``REPAIR_MIN_GAIN`` (:func:`hands_rested`: the exchange leaves the wrist bent onto the
+   hip; held-out hands on hips 11026 18.85 -> 12.17 mm, booth 10101 17.03 -> 7.97; BENCHMARKS "Session 46").
    The repaired body (of a full scan or a single view) is then refined ``FREED_ROUNDS`` rounds more in wider joint limits
    (:func:`limits_freed`, ``FitOptions.freed_limits``): its elbows free to bend within a second box about their own
    hinge (the box of :mod:`meshreg.poses` cannot flex an elbow as a human one bends past ~30 degrees), its shoulders,
