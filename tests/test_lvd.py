@@ -235,6 +235,19 @@ def _vertex_scan(truth):
     return target_from_points(points=truth[::3], normals=geometry.vertex_normals(truth, body.faces())[::3])
 
 
+def _stance_body(stance: str):
+    """The mean Anny body in a stance of ``poses.STANCES``: (its parameters, vertices (V, 3), :func:`_vertex_scan` of them)."""
+    from meshreg import body, poses
+    from meshreg.anny_params import AnnyParams
+
+    labels = body.bone_labels()
+    truth_p = AnnyParams.neutral()
+    for bone, rv in poses.stance_angles(stance, truth_p.phenotype).items():
+        truth_p.pose[labels.index(bone)] = rv
+    truth = truth_p.vertices(canonical=True)
+    return truth_p, truth, _vertex_scan(truth)
+
+
 def _crossed_legs(opts):
     """A body with its legs apart (one lifted forward, one out to the side) and Anny fitted to it with
     its legs crossed (each leg on the other's place, as LVD does on some wide poses): (truth vertices
@@ -502,19 +515,13 @@ def test_both_arms_fitted_as_mirror_vs_are_exchanged_in_the_local_passes():
     """Hands on hips with both arms fitted as their mirror "V"s (held-out 10944: both exchanges quick-ranked better than
     the body, and the one pass of the limb stages kept one: 49.75 mm, the left hand 293 mm off): a stage keeps one move a
     pass, so the swap check's limb stages run ``LOCAL_PASSES`` passes, the second exchanging the other arm."""
-    from meshreg import anny_fit, body, poses
-    from meshreg.anny_params import AnnyParams
+    from meshreg import anny_fit, body
     from meshreg.api import fit_score
     from meshreg.errors import Deadline
     from meshreg.methods import hybrid
 
     opts = anny_fit.FitOptions(iters=(10, 20, 30), scan_rounds=6)
-    labels = body.bone_labels()
-    truth_p = AnnyParams.neutral()
-    for bone, rv in poses.stance_angles("hands_on_hips", truth_p.phenotype).items():
-        truth_p.pose[labels.index(bone)] = rv
-    truth = truth_p.vertices(canonical=True)
-    scan = _vertex_scan(truth)
+    truth_p, truth, scan = _stance_body("hands_on_hips")
     wrong = truth_p
     for name in hybrid.EXCHANGES:  # both arms' mirror Vs
         wrong = hybrid.exchange_move(wrong, name, opts, Deadline())
@@ -531,19 +538,14 @@ def test_an_exchanged_arms_bent_wrist_is_put_at_rest():
     """Held-out hands on hips 11026: both arms exchanged by the repair, the left hand left bent onto the hip (80 mm off,
     18.85 mm V2V). :func:`hands_rested` puts the hand of an exchanged arm at rest and refines the body fully, kept only if it
     explains the scan better; the hand of an arm not exchanged is not tried."""
-    from meshreg import anny_fit, body, poses
-    from meshreg.anny_params import AnnyParams
+    from meshreg import anny_fit, body
     from meshreg.api import fit_score
     from meshreg.errors import Deadline
     from meshreg.methods import hybrid
 
     opts = anny_fit.FitOptions(iters=hybrid.FIT_ITERS, **hybrid.FULL_SCAN_REFINEMENT)  # as the hybrid refines a full scan
+    truth_p, truth, scan = _stance_body("hands_on_hips")
     labels = body.bone_labels()
-    truth_p = AnnyParams.neutral()
-    for bone, rv in poses.stance_angles("hands_on_hips", truth_p.phenotype).items():
-        truth_p.pose[labels.index(bone)] = rv
-    truth = truth_p.vertices(canonical=True)
-    scan = _vertex_scan(truth)
     bent = dataclasses.replace(truth_p, pose=truth_p.pose.copy())
     bent.pose[labels.index("wrist.L")] = (0.0, 0.0, 1.4)  # the left hand bent 80 degrees (refined fully, this scan of
     # the body's own vertices straightens it itself: the test is of the stage, not of the refinement)
