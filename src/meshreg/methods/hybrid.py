@@ -553,12 +553,9 @@ def hands_rested(params, score: float, target, opts, deadline, judge, kept):
             continue
         deadline.check("the hands at rest")
         moved = limb_move(params, hand, opts, deadline, target.points)
-        if moved is None:
-            continue
-        full = refined_on_scan(moved, target, opts, deadline)
-        s = judge(full.vertices(canonical=True))
-        if s < (1.0 - REPAIR_MIN_GAIN) * score:
-            params, score, more = full, s, more + [hand]
+        if moved is not None:
+            params, score, better = refined_if_better(moved, params, score, target, opts, deadline, judge)
+            more = more + [hand] if better else more
     return params, score, more
 
 
@@ -567,6 +564,12 @@ def phenotype_restarted(params, score: float, target, opts, deadline, judge):
     ``REPAIR_MIN_GAIN``. Returns (params, score, kept). A fit from LVD's start can end its phenotype in a local minimum
     (a child fitted as a short old adult at age 0.87, height 0 and weight 0, against the truth's 0.14, 0.81 and 0.30)."""
     start = dataclasses.replace(params, phenotype=np.full_like(params.phenotype, 0.5), pose=params.pose.copy())
+    return refined_if_better(start, params, score, target, opts, deadline, judge)
+
+
+def refined_if_better(start, params, score: float, target, opts, deadline, judge):
+    """``start`` refined fully on the scan, in place of the body ``params`` (scoring ``score``) if ``judge`` scores it
+    better by ``REPAIR_MIN_GAIN``. Returns (params, score, whether ``start`` was kept)."""
     full = refined_on_scan(start, target, opts, deadline)
     s = judge(full.vertices(canonical=True))
     if s < (1.0 - REPAIR_MIN_GAIN) * score:
