@@ -16,7 +16,7 @@ import time
 import numpy as np
 from scipy.spatial import cKDTree
 
-from meshreg import api, body
+from meshreg import api, body, metrics
 from meshreg.prepare import UNIT_SCALE
 from meshreg.synth import SynthOptions, body_case
 
@@ -44,14 +44,13 @@ def probe_row(seed: int) -> dict:
     t = time.perf_counter()
     reg = api.register(case.scan, seed=0)
     sec = time.perf_counter() - t
-    mm = UNIT_SCALE[case.meta["units"]] * 1000.0
-    err = np.linalg.norm(reg.vertices - case.gt, axis=1) * mm
-    sided = body.vertex_sided_parts()
-    worst = max((float(err[sided == p].mean()), body.SIDED_PART_NAMES[p]) for p in np.unique(sided))
-    far = cKDTree(reg.vertices).query(case.scan.points)[0] * mm > FAR_MM
+    unit = UNIT_SCALE[case.meta["units"]]  # metres per unit of the scan (and of the truth)
+    v2v = metrics.v2v(reg.vertices, case.gt, unit, body.vertex_sided_parts(), body.SIDED_PART_NAMES)
+    worst = max(v2v["v2v_part_mean_mm"].items(), key=lambda kv: kv[1])
+    far = cKDTree(reg.vertices).query(case.scan.points)[0] * unit * 1000.0 > FAR_MM
     q = reg.info["fit_quality"]
     return {"seed": seed, "stance": o.stance, "kind": o.kind, "units": o.units, "wide": o.wideness, "floor": o.floor,
-            "v2v": round(float(err.mean()), 2), "worst_part": [worst[1], round(worst[0])], "seconds": round(sec, 1),
+            "v2v": round(v2v["v2v_mean_mm"], 2), "worst_part": [worst[0], round(worst[1])], "seconds": round(sec, 1),
             "suspect": q.get("suspect"), "relative": q.get("relative_score"), "far_share": round(float(far.mean()), 5),
             "repairs": reg.info["prealign"].get("limb_repairs")}
 
