@@ -534,6 +534,30 @@ def test_both_arms_fitted_as_mirror_vs_are_exchanged_in_the_local_passes():
     assert hybrid.LOCAL_PASSES >= 2 and len(one[2]) == 1 and sorted(both[2]) == sorted(hybrid.EXCHANGES), (one[2], both[2])
     assert err(wrong) > 0.08 and err(both[0]) < 0.05 and err(both[0]) < 0.5 * err(one[0]), (err(wrong), err(one[0]), err(both[0]))
 
+def test_an_exchanged_arm_has_its_hand_at_rest():
+    """The exchange puts the arm's hand at rest on its new forearm. Carried over as the fit had it, the hand of a mirror V
+    fitted with its wrist folded stayed folded, and the quick ranking, on a subset of the vertices, could not see what the
+    fully refined move then kept or lost (held-out hands on hips 11063: the exchange quick-ranked first in every pass and was
+    never kept, the right hand 251 mm off, 35.56 mm V2V; the hand at rest in the move, 1.42 mm)."""
+    from meshreg import anny_fit, body
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+
+    opts = anny_fit.FitOptions(iters=(10, 20, 30), scan_rounds=6)
+    truth_p, truth, scan = _stance_body("hands_on_hips")  # its hands at rest
+    labels = body.bone_labels()
+    name = "arm.R elbow and hand exchanged"
+    wrong = hybrid.exchange_move(truth_p, name, opts, Deadline())  # the mirror V ...
+    wrong.pose[labels.index("wrist.R")] = (0.0, 0.0, 1.4)  # ... its hand folded at the wrist
+    back = hybrid.exchange_move(wrong, name, opts, Deadline())
+    hand = body.vertex_sided_parts() == body.SIDED_PART_NAMES.index("right hand")
+    err = lambda params: np.linalg.norm(params.vertices(canonical=True) - truth, axis=1)[hand].mean()
+    assert np.abs(back.pose[hybrid.descendants("wrist.R")]).max() == 0.0
+    refined = anny_fit.refine_to_scan(back, scan.points, None, None, opts, Deadline(), scan.normals)
+    # the hand carried over folded, then refined: 52 mm off; at rest: 24 mm (what is left is the arm's own twist)
+    assert err(wrong) > 0.2 and err(refined) < 0.035, (err(wrong), err(refined))
+
+
 def test_an_exchanged_arms_bent_wrist_is_put_at_rest():
     """Held-out hands on hips 11026: both arms exchanged by the repair, the left hand left bent onto the hip (80 mm off,
     18.85 mm V2V). :func:`hands_rested` puts the hand of an exchanged arm at rest and refines the body fully, kept only if it

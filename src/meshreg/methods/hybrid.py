@@ -47,7 +47,8 @@
    arm or hand put back at rest (a knee or elbow bent the wrong way; an arm fitted far from its place: measured on
    fresh wide 8002, 109.2 -> 7.9 mm, BENCHMARKS "Session 20"; a hand bent at the wrist onto the body or a leg: held-out
    9909, 16.8 -> 2.2 mm, "Session 37"), then an arm's elbow and hand exchanged (``EXCHANGES``: a bent arm fitted as its
-   mirror "V", the elbow where the truth's hand is; held-out hands on hips, "Session 40"), then a whole arm or leg pointed at the scan's
+   mirror "V", the elbow where the truth's hand is; held-out hands on hips, "Session 40"; its hand put at rest on the new
+   forearm, "Session 47"), then a whole arm or leg pointed at the scan's
    points the body leaves unexplained within its reach (``REACHES``: a limb fitted far from its points, held
    there by the points it lies on; unseen wide 8203, BENCHMARKS "Session 32"), then the neck and head turned the other way
    (``HEAD_MIRROR``) or put back at rest (``HEAD_STAGE``), again while a pass keeps a move; a move
@@ -74,8 +75,8 @@
    would (:func:`meshreg.api.relative_score`) is refined again from the mean phenotype, its pose kept (:func:`phenotype_restarted`:
    a child fitted as a short old adult, held-out walking mesh 11002, 16.69 -> 1.40 mm; BENCHMARKS "Session 45").
    Where the repair exchanged an arm's elbow and hand, that hand is then put at rest and the body refined fully, kept if
-   it explains the scan better by ``REPAIR_MIN_GAIN`` (:func:`hands_rested`: the exchange leaves the wrist bent onto the
-   hip; held-out hands on hips 11026 18.85 -> 12.17 mm, booth 10101 17.03 -> 7.97; BENCHMARKS "Session 46").
+   it explains the scan better by ``REPAIR_MIN_GAIN`` (:func:`hands_rested`: the refinement can bend the wrist onto the
+   hip again; held-out hands on hips 11026 18.85 -> 12.17 mm, booth 10101 17.03 -> 7.97; BENCHMARKS "Session 46").
    The repaired body (of a full scan or a single view) is then refined ``FREED_ROUNDS`` rounds more in wider joint limits
    (:func:`limits_freed`, ``FitOptions.freed_limits``): its elbows free to bend within a second box about their own
    hinge (the box of :mod:`meshreg.poses` cannot flex an elbow as a human one bends past ~30 degrees), its shoulders,
@@ -211,7 +212,7 @@ EXCHANGES = ("arm.L elbow and hand exchanged", "arm.R elbow and hand exchanged")
 EXCHANGE_CHAIN = {EXCHANGES[0]: ("upperarm01.L", "lowerarm01.L", "wrist.L"),
                   EXCHANGES[1]: ("upperarm01.R", "lowerarm01.R", "wrist.R")}  # move -> (top, middle, end bone)
 EXCHANGE_MIN_BEND_DEG = 60.0  # ... tried only on an arm the fit bends at least this far (a straight arm exchanged is itself)
-# ... and where one was kept, that arm's hand put at rest after the repair, refined fully (hands_rested)
+# ... and where one was kept, that arm's hand put at rest again after the repair, refined fully (hands_rested)
 EXCHANGE_HAND = {EXCHANGES[0]: "hand.L at rest", EXCHANGES[1]: "hand.R at rest"}
 STAGES = ((FLIP, UPPER_FLIP), SWAPS, RESETS, EXCHANGES, REACHES, HEAD_STAGE)
 # a full scan's body under REPAIR_SCORE that still leaves more than this share of the scan's points unexplained after the swap
@@ -353,7 +354,11 @@ def exchange_move(params, name: str, opts, deadline):
     """The arm of ``name`` (``EXCHANGE_CHAIN``: its shoulder, elbow and wrist bones) with its elbow and hand exchanged: started
     at rest, the upper arm pointed from the shoulder at the fitted wrist and the forearm from there back at the fitted elbow
     (each bone at its rest distance along its line, the hand carried with the wrist), then the body fitted to that skeleton
-    (:func:`meshreg.anny_fit.fit_joints`). Where the fit laid a bent arm as its mirror "V" (the elbow where the truth's hand
+    (:func:`meshreg.anny_fit.fit_joints`) and the hand put at rest on the new forearm. Carried over as the fit had it, a hand
+    folded at the wrist stayed folded, and the quick ranking, on a subset of the vertices, barely sees a hand: held-out hands
+    on hips 11063, the exchange quick-ranked first in every pass and was never kept, the right hand 251 mm off, 35.56 mm V2V;
+    with the hand at rest 1.42 (the hand's targets turned with the forearm instead: 1.46, but 3.35 -> 8.22 on 10108, its
+    hand's roll lost; BENCHMARKS "Session 47"). Where the fit laid a bent arm as its mirror "V" (the elbow where the truth's hand
     is and the hand where its elbow is), the two shapes cover nearly the same points and no refinement crosses between
     them. None where the fitted arm is bent less than ``EXCHANGE_MIN_BEND_DEG`` (the fitted mirror V of held-out hands on
     hips 10001 bent 113 degrees; a wide pose's repair, 27.3 s, took 34.7 with the move tried on every arm)."""
@@ -379,7 +384,9 @@ def exchange_move(params, name: str, opts, deadline):
             target[j] = origin + way * np.linalg.norm(rest[j] - rest[a])
     below = descendants(labels[end])[1:]
     target[below] = rest[below] - rest[end] + target[end]
-    return anny_fit.fit_joints(start, target, opts, deadline=deadline)
+    out = anny_fit.fit_joints(start, target, opts, deadline=deadline)
+    out.pose[descendants(labels[end])] = 0.0  # the hand at rest on the new forearm
+    return out
 
 
 RESET_MIN_DEG = 60.0  # the swap check's resets without a kept swap: only of a limb whose top bone is turned at least this far
