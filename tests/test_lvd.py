@@ -534,6 +534,7 @@ def test_both_arms_fitted_as_mirror_vs_are_exchanged_in_the_local_passes():
     assert hybrid.LOCAL_PASSES >= 2 and len(one[2]) == 1 and sorted(both[2]) == sorted(hybrid.EXCHANGES), (one[2], both[2])
     assert err(wrong) > 0.08 and err(both[0]) < 0.05 and err(both[0]) < 0.5 * err(one[0]), (err(wrong), err(one[0]), err(both[0]))
 
+
 def test_an_exchanged_arm_has_its_hand_at_rest():
     """The exchange puts the arm's hand at rest on its new forearm. Carried over as the fit had it, the hand of a mirror V
     fitted with its wrist folded stayed folded, and the quick ranking, on a subset of the vertices, could not see what the

@@ -251,6 +251,34 @@ def test_fit_quality_flags_a_body_nicp_laid_onto_the_scan(anny):
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_fit_quality_flags_the_points_a_fit_leaves_unexplained(anny, dtype):
+    """A fit whose hand lies 5 cm from the scan's hand leaves that hand's points unexplained: the report's
+    ``fit_quality`` (``unexplained``) flags it by ``unexplained_share`` while its relative score stays under
+    ``SUSPECT_RELATIVE`` (the hybrid's second-opinion trigger, without it, does not); the scan's own body is not
+    flagged. The share, measured to the fit's vertices, face centres and edge midpoints, is bracketed by trimesh's exact
+    point-to-surface distances (never below the share beyond ``far``, never above the share beyond ``far`` less 5 mm)."""
+    import trimesh
+
+    from meshreg import body
+    from meshreg.api import SUSPECT_RELATIVE, SUSPECT_UNEXPLAINED, UNEXPLAINED_M, fit_quality, unexplained_share
+    from meshreg.synth import SynthOptions, body_case
+
+    case = body_case(3, SynthOptions(kind="points", wideness=0.3, yaw_deg=0.0, noise_mm=3.0, n_points=40_000))
+    gt, pts = case.gt.astype(dtype), case.scan.points.astype(dtype)
+    hand = body.vertex_sided_parts() == body.SIDED_PART_NAMES.index("right hand")
+    off = gt.copy()
+    off[hand] += np.array([0.0, 0.0, 0.05], dtype)
+    good, bad = fit_quality(gt, pts, "anny", unexplained=pts), fit_quality(off, pts, "anny", unexplained=pts)
+    assert not good["suspect"] and good["unexplained_share"] < 0.1 * SUSPECT_UNEXPLAINED, good
+    assert bad["suspect"] and bad["unexplained_share"] > SUSPECT_UNEXPLAINED and bad["relative_score"] < SUSPECT_RELATIVE, bad
+    assert not fit_quality(off, pts, "anny")["suspect"] and "unexplained_share" not in fit_quality(off, pts, "anny")
+    near = pts[np.linalg.norm(pts - gt[hand].mean(0), axis=1) < 0.25]
+    exact = trimesh.Trimesh(off, body.faces(), process=False).nearest.on_surface(near)[1]
+    share = unexplained_share(off.astype(np.float64), body.faces(), near)
+    assert np.mean(exact > UNEXPLAINED_M) <= share <= np.mean(exact > UNEXPLAINED_M - 0.005), (share, np.mean(exact > UNEXPLAINED_M))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_fit_quality_is_relative_to_body_size_and_scan_noise(anny, dtype):
     """A perfect fit's score grows with the body's size (its vertex spacing) and the scan's noise, so
     ``suspect`` compares ``fit_score_mm`` with ``perfect_fit_mm``: the same scan and fit at 0.4 times the size
@@ -317,8 +345,8 @@ def test_fit_score_sees_points_changed_in_place():
 
 def test_suspect_warning_is_one_line_with_the_relative_score(capsys):
     """``meshreg register``'s warning on a suspect fit: one stderr line naming the score, its multiple of a
-    perfect fit's and the threshold of the scan's kind; nothing for a fit that is not suspect. The HTML
-    report's title says the same."""
+    perfect fit's and the threshold of the scan's kind, and the share of points the fit leaves unexplained where
+    that flagged it; nothing for a fit that is not suspect. The HTML report's title says the same."""
     from meshreg.cli import _html_title, warn_if_suspect
 
     class Reg:
@@ -332,6 +360,10 @@ def test_suspect_warning_is_one_line_with_the_relative_score(capsys):
     Reg.info["fit_quality"].update(single_view=False, suspect=False)
     warn_if_suspect(Reg)
     assert capsys.readouterr().err == "" and _html_title(Reg) == "meshreg hybrid - fit score 13.6 mm, 1.62x a perfect fit's"
+    Reg.info["fit_quality"].update(relative_score=1.04, suspect=True, unexplained_share=0.0389)  # flagged by its unexplained points
+    warn_if_suspect(Reg)
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "3.9% of its points lie over 2 cm from the fit, flagged above 1%" in err, err
 
 
 def test_coarse_template_is_read_back_from_the_cache_as_built(tmp_path, monkeypatch):

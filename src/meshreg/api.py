@@ -227,6 +227,9 @@ NOISE_CAP_MM = 6.0  # scan_noise counted at most this (about 10 mm of scanner no
 SUSPECT_RELATIVE = 1.15  # full scans: fit_score above this multiple of a perfect fit's is suspect
 SUSPECT_BODY_RELATIVE = 1.6  # ... or the hybrid's Anny body's (before NICP) above this (good fits up to 1.46; the 4 misses 1.54-2.35, all caught above)
 SUSPECT_RELATIVE_VIEW = 1.3  # single views, whose hidden side scores too (48 views: within 30 mm 0.95-2.47, the 13 beyond 1.46-3.12)
+UNEXPLAINED_M = 0.02  # metres: a scan point farther than this from a fit's surface is one the fit does not explain
+UNEXPLAINED_NOISE = 5.0  # ... or than this many times the scan's noise (scan_noise), where that is farther
+SUSPECT_UNEXPLAINED = 0.01  # full scans: more than this share of such points is suspect too (unexplained_share; good fits up to 0.58%)
 
 
 def scan_noise(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, edge: float | None = None) -> float:
@@ -265,8 +268,17 @@ def relative_score(vertices: np.ndarray, score: float, points: np.ndarray) -> fl
     return 1000.0 * (score - _scan_index(points)[1]) / max(perfect, 1e-9)
 
 
+def unexplained_share(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, far: float = UNEXPLAINED_M) -> float:
+    """The share of points (N, 3) farther than ``far`` from a fit's surface, measured to its vertices (V, 3), face
+    centres and edge midpoints (faces (F, 3)): Anny's faces are large in places, and to its vertices alone the true
+    body left up to 1.3% of a scan's points 3 cm away (BENCHMARKS "Session 48")."""
+    tri = vertices[faces]  # (F, 3, 3)
+    samples = np.concatenate([vertices, tri.mean(1), (0.5 * (tri + np.roll(tri, -1, axis=1))).reshape(-1, 3)])
+    return float(np.mean(cKDTree(samples).query(points, workers=-1)[0] > far))
+
+
 def fit_quality(vertices: np.ndarray, points: np.ndarray, template_name: str, body_score: float | None = None,
-                partial: bool = False) -> dict:
+                partial: bool = False, unexplained: np.ndarray | None = None) -> dict:
     """The report's ``fit_quality``: ``fit_score_mm`` (:func:`fit_score`, canonical mm, less what a
     scan sparser than ``SCORE_POINTS`` adds: :func:`sampling_excess`; without that correction a perfect fit
     scored 18-20 mm on a 2,000-point scan against 10-12 at 40,000). ``body_score``: the hybrid's refined
@@ -277,7 +289,13 @@ def fit_quality(vertices: np.ndarray, points: np.ndarray, template_name: str, bo
     body scores on this scan (``PERFECT_EDGE`` times its mean edge, the body's size, plus ``PERFECT_NOISE``
     times :func:`scan_noise`, ``scan_noise_mm``), ``relative_score`` (``fit_score_mm`` over it) and
     ``suspect``: the fit explains the scan poorly (``relative_score`` above ``SUSPECT_RELATIVE``, or the body's
-    above ``SUSPECT_BODY_RELATIVE``; on a ``partial`` (single-view) scan, ``single_view``, above ``SUSPECT_RELATIVE_VIEW``)."""
+    above ``SUSPECT_BODY_RELATIVE``; on a ``partial`` (single-view) scan, ``single_view``, above ``SUSPECT_RELATIVE_VIEW``).
+    With ``unexplained`` points (M, 3) (the report's: the scan's main surface, :attr:`meshreg.prepare.Target.main_points`,
+    without clusters kept apart such as an object beside the body; the hybrid's second opinion is triggered without it),
+    on a full scan also ``unexplained_share`` (:func:`unexplained_share` of those, beyond ``UNEXPLAINED_M`` or
+    ``UNEXPLAINED_NOISE`` times the noise) and ``suspect`` where it is above ``SUSPECT_UNEXPLAINED``: a limb
+    fitted onto another part leaves its own points unexplained, which a mean score barely sees (held-out arms crossed
+    11074: the right hand on the face, 29.45 mm V2V at 1.04x a perfect fit's score; BENCHMARKS "Session 48")."""
     excess = _scan_index(points)[1]
     score = 1000.0 * (fit_score(vertices, points) - excess)
     out = {"fit_score_mm": round(score, 2)}
@@ -291,6 +309,12 @@ def fit_quality(vertices: np.ndarray, points: np.ndarray, template_name: str, bo
             out["suspect"] = bool(score > SUSPECT_RELATIVE_VIEW * perfect)
         else:
             out["suspect"] = bool(score > SUSPECT_RELATIVE * perfect or out.get("body_score_mm", 0.0) > SUSPECT_BODY_RELATIVE * perfect)
+            if unexplained is not None:
+                from meshreg import body
+
+                far = max(UNEXPLAINED_M, UNEXPLAINED_NOISE * noise / 1000.0)
+                out["unexplained_share"] = round(unexplained_share(vertices, body.faces(), unexplained, far), 5)
+                out["suspect"] = out["suspect"] or out["unexplained_share"] > SUSPECT_UNEXPLAINED
     return out
 
 
@@ -387,7 +411,8 @@ def _finish(scan, frame, tmpl, target, verts_c, conf, match, method, history, ti
             "removed_points": target.removed,
             "normals_flipped": bool(target.normals_flipped),
             "landmarks": 0 if lm is None else int(len(lm[0])),
-            "fit_quality": fit_quality(verts_c, target.points, tmpl.name, _body_score(align_info), _is_partial(align_info, target)),
+            "fit_quality": fit_quality(verts_c, target.points, tmpl.name, _body_score(align_info), _is_partial(align_info, target),
+                                       target.main_points),
             "coverage": coverage.coverage(verts_c, target.points, tmpl.parts, tmpl.part_names, faces=tmpl.faces),
         },
     )
