@@ -394,10 +394,12 @@ def test_coarse_template_is_read_back_from_the_cache_as_built(tmp_path, monkeypa
 
 
 def test_anny_size_is_the_templates():
-    """``ANNY_SIZE`` judges a scan's units before torch is imported (:func:`meshreg.api._scan_and_target`)."""
+    """``ANNY_SIZE`` judges a scan's units before torch is imported (:func:`meshreg.api._scan_and_target`). Equal to
+    1e-12, not to the bit: Anny's model, built from its assets on each machine, came out 2.7e-15 m taller on one host
+    (session 48)."""
     from meshreg.template import ANNY_SIZE, load_template
 
-    assert load_template("anny").size == ANNY_SIZE
+    assert load_template("anny").size == pytest.approx(ANNY_SIZE, rel=1e-12)
 
 
 def test_the_command_exits_with_its_code_and_all_it_printed(tmp_path):
