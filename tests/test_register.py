@@ -270,6 +270,7 @@ def test_fit_quality_flags_the_points_a_fit_leaves_unexplained(anny, dtype):
     off[hand] += np.array([0.0, 0.0, 0.05], dtype)
     good, bad = fit_quality(gt, pts, "anny", unexplained=pts), fit_quality(off, pts, "anny", unexplained=pts)
     assert not good["suspect"] and good["unexplained_share"] < 0.1 * SUSPECT_UNEXPLAINED, good
+    assert good["unexplained_beyond_mm"] == pytest.approx(1000.0 * UNEXPLAINED_M)  # 3 mm of noise: 5x is nearer than 2 cm
     assert bad["suspect"] and bad["unexplained_share"] > SUSPECT_UNEXPLAINED and bad["relative_score"] < SUSPECT_RELATIVE, bad
     assert not fit_quality(off, pts, "anny")["suspect"] and "unexplained_share" not in fit_quality(off, pts, "anny")
     near = pts[np.linalg.norm(pts - gt[hand].mean(0), axis=1) < 0.25]
@@ -284,7 +285,8 @@ def test_fit_quality_is_relative_to_body_size_and_scan_noise(anny, dtype):
     ``suspect`` compares ``fit_score_mm`` with ``perfect_fit_mm``: the same scan and fit at 0.4 times the size
     (a small child) keep their ``relative_score``; a large adult's true body under 10 mm of noise (scoring
     over the old absolute 15 mm) is not suspect, and ``scan_noise_mm`` finds the noise across the surface
-    (10 mm isotropic: 5.8 mm along the normal); the turned body is suspect at both sizes."""
+    (10 mm isotropic: 5.8 mm along the normal), its unexplained points counted beyond 5x that; the turned body is
+    suspect at both sizes."""
     from meshreg.api import fit_quality
     from meshreg.synth import SynthOptions, body_case
 
@@ -299,9 +301,10 @@ def test_fit_quality_is_relative_to_body_size_and_scan_noise(anny, dtype):
     assert fit_quality(turned, pts, "anny")["suspect"] and fit_quality(small(turned), small(pts), "anny")["suspect"]
     assert fit_quality(gt, pts, "anny", partial=True)["suspect"] is False
     noisy = body_case(5001, SynthOptions(kind="points", wideness=0.35, noise_mm=10.0, n_points=40_000))
-    q = fit_quality(noisy.gt, noisy.scan.points, "anny")
+    q = fit_quality(noisy.gt, noisy.scan.points, "anny", unexplained=noisy.scan.points)
     assert q["fit_score_mm"] > 15 and not q["suspect"] and 0.9 < q["relative_score"] < 1.1, q
     assert 5.0 < q["scan_noise_mm"] < 6.5, q
+    assert q["unexplained_beyond_mm"] == pytest.approx(5.0 * q["scan_noise_mm"], abs=0.05), q  # 5x the noise, past 2 cm
 
 
 def test_fit_quality_means_the_same_on_a_sparse_scan(anny):
@@ -364,6 +367,9 @@ def test_suspect_warning_is_one_line_with_the_relative_score(capsys):
     warn_if_suspect(Reg)
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "3.9% of its points lie over 2 cm from the fit, flagged above 1%" in err, err
+    Reg.info["fit_quality"].update(unexplained_beyond_mm=31.0)  # a scan noisy enough that 5x its noise is farther
+    warn_if_suspect(Reg)
+    assert "3.9% of its points lie over 3.1 cm from the fit" in capsys.readouterr().err
 
 
 def test_coarse_template_is_read_back_from_the_cache_as_built(tmp_path, monkeypatch):

@@ -292,8 +292,8 @@ def fit_quality(vertices: np.ndarray, points: np.ndarray, template_name: str, bo
     above ``SUSPECT_BODY_RELATIVE``; on a ``partial`` (single-view) scan, ``single_view``, above ``SUSPECT_RELATIVE_VIEW``).
     With ``unexplained`` points (M, 3) (the report's: the scan's main surface, :attr:`meshreg.prepare.Target.main_points`,
     without clusters kept apart such as an object beside the body; the hybrid's second opinion is triggered without it),
-    on a full scan also ``unexplained_share`` (:func:`unexplained_share` of those, beyond ``UNEXPLAINED_M`` or
-    ``UNEXPLAINED_NOISE`` times the noise) and ``suspect`` where it is above ``SUSPECT_UNEXPLAINED``: a limb
+    on a full scan also ``unexplained_share`` (:func:`unexplained_share` of those, beyond ``unexplained_beyond_mm``:
+    ``UNEXPLAINED_M`` or ``UNEXPLAINED_NOISE`` times the noise, the farther) and ``suspect`` where it is above ``SUSPECT_UNEXPLAINED``: a limb
     fitted onto another part leaves its own points unexplained, which a mean score barely sees (held-out arms crossed
     11074: the right hand on the face, 29.45 mm V2V at 1.04x a perfect fit's score; BENCHMARKS "Session 48")."""
     excess = _scan_index(points)[1]
@@ -314,6 +314,7 @@ def fit_quality(vertices: np.ndarray, points: np.ndarray, template_name: str, bo
 
                 far = max(UNEXPLAINED_M, UNEXPLAINED_NOISE * noise / 1000.0)
                 out["unexplained_share"] = round(unexplained_share(vertices, body.faces(), unexplained, far), 5)
+                out["unexplained_beyond_mm"] = round(1000.0 * far, 2)
                 out["suspect"] = out["suspect"] or out["unexplained_share"] > SUSPECT_UNEXPLAINED
     return out
 

@@ -256,7 +256,8 @@ def warn_if_suspect(reg) -> None:
         limit = f"a single view is flagged above {SUSPECT_RELATIVE_VIEW:g}x" if q.get("single_view") else \
             f"good fits score up to ~1.0x, flagged above {SUSPECT_RELATIVE:g}x"
         share = q.get("unexplained_share", 0.0)
-        far = f"; {100 * share:.1f}% of its points lie over {100 * UNEXPLAINED_M:g} cm from the fit, flagged above" \
+        beyond = q.get("unexplained_beyond_mm", 1000.0 * UNEXPLAINED_M) / 10.0
+        far = f"; {100 * share:.1f}% of its points lie over {beyond:.3g} cm from the fit, flagged above" \
               f" {100 * SUSPECT_UNEXPLAINED:g}%" if share > SUSPECT_UNEXPLAINED else ""
         print(f"warning: the fit explains the scan poorly (fit score {q['fit_score_mm']:.1f} mm{body}, {q['relative_score']:.2f}x a"
               f" perfect fit's {q['perfect_fit_mm']:.1f} mm on this scan; {limit}{far}):"
