@@ -175,7 +175,7 @@ def test_suspect_full_scan_gets_a_second_opinion(monkeypatch):
     from meshreg.synth import SynthOptions, body_case
 
     quality, calls = api.fit_quality, []
-    monkeypatch.setattr(api, "fit_quality", lambda v, p, n, *body: {**quality(v, p, n, *body), "suspect": not calls.append(1) and len(calls) == 1})
+    monkeypatch.setattr(api, "fit_quality", lambda v, p, n, *body, **kw: {**quality(v, p, n, *body, **kw), "suspect": not calls.append(1) and len(calls) == 1})
     predict, lvd_runs = infer.predict, []
     monkeypatch.setattr(infer, "predict", lambda *a, **k: lvd_runs.append(1) or predict(*a, **k))
     reg = register(body_case(78, SynthOptions(kind="points", n_points=20_000)).scan)
@@ -185,6 +185,36 @@ def test_suspect_full_scan_gets_a_second_opinion(monkeypatch):
     assert (second["full_moves_score"] is None) == (second["full_moves_limb_repairs"] is None), second
     assert "second_opinion" in reg.timings and len(lvd_runs) == len(reg.info["prealign"]["anny_fit_scores"])  # views reused
     assert hybrid.FULL_SCAN_REFINEMENT["scan_keep_curvature"]
+
+
+def test_a_scan_no_body_explains_gets_no_second_opinion(monkeypatch):
+    """A suspect full scan whose result leaves more than ``NOT_A_BODY_SHARE`` of its main points unexplained (here
+    declared so) is not run again: no body explains it (a random cloud spent 230 s of 407 on the second opinion and
+    kept the same fit); the report says why. The share is computed on the scan's main surface, as the report's."""
+    from meshreg import api, register
+    from meshreg.methods import hybrid
+    from meshreg.synth import SynthOptions, body_case
+
+    import inspect
+
+    quality, seen = api.fit_quality, []
+
+    def declared(*a, **kw):
+        q, unexplained = quality(*a, **kw), inspect.signature(quality).bind(*a, **kw).arguments.get("unexplained")
+        if unexplained is not None:
+            seen.append(len(unexplained))
+            q["unexplained_share"] = hybrid.NOT_A_BODY_SHARE + 0.01
+        return {**q, "suspect": True}
+
+    monkeypatch.setattr(api, "fit_quality", declared)
+    runs, run = [], hybrid._run
+    monkeypatch.setattr(hybrid, "_run", lambda *a, **k: runs.append(1) or run(*a, **k))
+    case = body_case(78, SynthOptions(kind="points", n_points=20_000))
+    reg = register(case.scan)
+    second = reg.info["prealign"]["second_opinion"]
+    assert second == {"skipped": "not_a_body", "unexplained_share": hybrid.NOT_A_BODY_SHARE + 0.01}, second
+    assert len(runs) == 1 and "second_opinion" not in reg.timings and seen, (runs, reg.timings)
+    assert np.linalg.norm(reg.vertices - case.gt, axis=1).mean() < 0.012  # the first run's fit, returned as it is
 
 
 def test_one_sidedness_tells_single_view_scans_from_full_ones():

@@ -103,7 +103,9 @@
    each refined fully (:func:`moves_refined_fully`: the repair's quick ranking can hide a move that explains
    the scan far better), then the resets and the limbs pointed at the unexplained points (a result of it that
    is still suspect is dropped); the result explaining the scan
-   best is kept (``second_opinion`` in the report).
+   best is kept (``second_opinion`` in the report). Not where the first result leaves more than ``NOT_A_BODY_SHARE`` of
+   the scan's main points unexplained (``fit_quality``'s ``unexplained_share``): no one body explains such a scan (a
+   random cloud of points: 64%; the real bodies the second opinion was measured on, LVD lost in every view: 18%).
 """
 from __future__ import annotations
 
@@ -125,6 +127,10 @@ GOOD_FIT = 0.03  # metres: a fit_score of LVD's explained body below this needs 
 PARTIAL_SIDEDNESS = 0.3  # one_sidedness above this: a single-view scan
 SINGLE_VIEW_MAX_MOVE = 0.025  # metres: on a single view, NICP alone wins only if it moved the template less than this
 SINGLE_VIEW_SCORE_SLACK = 1.1  # ... and its fit_score is at most 10% above the Anny path's
+# a suspect full scan whose result leaves more than this share of the scan's main points unexplained (the report's
+# ``unexplained_share``) gets no second opinion: no one body explains it (a random cloud of points: 64%, 230 s of 407 spent
+# on the second opinion; the worst real body, LVD lost in every view, 18%; BENCHMARKS "Session 49")
+NOT_A_BODY_SHARE = 0.35
 REPAIR_SCORE = 0.015  # metres: above this fit_score of the refined body (full scans), its limbs are repaired
 HEAD_REPAIR_SCORE = 0.010  # metres: above this fit_score of the refined body (full scans), its head is repaired
 REPAIR_PASSES = 3  # the repair's stages run again while a pass keeps a move, at most this many passes
@@ -663,6 +669,13 @@ def run(tmpl, target, model, opts, lm, seed, progress, deadline, timings):
     fit = _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache, keep=True)
     info = fit["align"]
     if info["scores_are"] != "fit_score" or not fit_quality(fit["result"][0], target.points, "anny")["suspect"]:
+        return fit
+    share = fit_quality(fit["result"][0], target.points, "anny", unexplained=target.main_points)["unexplained_share"]
+    if share > NOT_A_BODY_SHARE:
+        info["second_opinion"] = {"skipped": "not_a_body", "unexplained_share": share}
+        if progress:
+            print(f"hybrid: {100 * share:.0f}% of the scan's points lie far from the best body found: it does not look like one"
+                  " body; no second opinion", file=sys.stderr, flush=True)
         return fit
     if progress:
         print("hybrid: the fit is suspect: refining again with L-BFGS started afresh every round, and its flip and swaps fully ...",
