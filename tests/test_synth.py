@@ -230,6 +230,53 @@ def test_a_pinhole_camera_sees_less_than_a_hemisphere():
     assert 0.25 < near.mean() < (1 - r / d) / 2  # within the cap, (1 - cos 70.5) / 2 of the sphere (orthographic: 1 / 2)
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_a_scans_camera_is_found_pinhole_or_orthographic(dtype):
+    """``geometry.camera_of`` with the scan's points: two spheres 0.9 m above and below a pinhole camera's axis (a head
+    and feet) seen by it from 2 m get an eye near there (the camera sees past their horizontal rims: many seen points
+    face away from an orthographic camera's gaze, none from the eye); the halves an orthographic camera sees get none;
+    either way the view is the mean normal's."""
+    from meshreg import geometry
+
+    rng = np.random.default_rng(0)
+    n = rng.normal(size=(20000, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    n = np.vstack([n, n])
+    pts = n * 0.1 + np.repeat([[0.0, 0.0, 0.9], [0.0, 0.0, -0.9]], 20000, axis=0)
+    eye = np.array([0.0, -2.0, 0.0])  # the body's centre 2 m in front of it, along -y
+    pinhole = synth.visible_from_point(pts, n, np.zeros(3), -90.0, 2.0, pixel=0.01)
+    ortho = synth.visible_from(pts, n, -90.0, pixel=0.01)
+    for seen, found in ((pinhole, True), (ortho, False)):
+        p, nn = pts[seen].astype(dtype), n[seen].astype(dtype)
+        cam = geometry.camera_of(nn, p)
+        assert np.allclose(cam.view, geometry.camera_of(nn).view) and cam.view[1] < -0.99
+        assert (cam.eye is not None) == found, cam.eye
+        if found:
+            assert abs(np.linalg.norm(cam.eye - p.mean(axis=0)) - np.linalg.norm(eye - p.mean(axis=0))) < 0.3, cam.eye
+            assert np.array_equal(cam.sees(pts, n, 0.01), geometry.visible_from(pts, n, *cam[:3], 0.01, eye=cam.eye))
+    assert geometry.camera_of(n[pinhole]).eye is None  # without its points: orthographic, as before
+
+
+def test_a_depth_views_camera_sees_what_the_scan_shows(anny):
+    """On a depth camera's view of a body (2 m away), the estimated pinhole camera says the truth's vertices it sees
+    lie on the scan's points more often than an orthographic camera's (measured: 0.2-16.7% of those seen more than
+    15 mm from every point orthographic, 0.1-6.8% pinhole; BENCHMARKS "Session 50")."""
+    from scipy.spatial import cKDTree
+
+    from meshreg import body, geometry
+    from meshreg.anny_fit import VIEW_PIXEL
+    from meshreg.synth import SynthOptions, body_case
+
+    case = body_case(6031, SynthOptions(kind="partial", wideness=0.35, yaw_deg=None, noise_mm=3.0, n_points=20_000,
+                                        camera_m=2.0))
+    far = cKDTree(case.scan.points).query(case.gt)[0] > 0.015
+    normals = geometry.vertex_normals(case.gt, body.faces())
+    cam = geometry.camera_of(case.scan.normals, case.scan.points)
+    assert cam.eye is not None
+    off = lambda camera: far[camera.sees(case.gt, normals, VIEW_PIXEL)].mean()
+    assert off(cam) < 0.5 * off(geometry.Camera(*cam[:3])), (off(cam), off(geometry.Camera(*cam[:3])))
+
+
 def test_a_dense_noisy_mesh_scan_gets_its_surfaces_normals(anny):
     """A mesh scan's normals are the PCA of its samples, on the side of its smoothed vertex normals
     (``prepare.MESH_NORMALS``): on a dense scanner's mesh (``mesh_detail`` 3: triangles ~1.4 mm across under

@@ -588,8 +588,8 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     ``opts.scan_normal_match`` both matchings skip pairs whose normals disagree), then runs
     L-BFGS on pose, phenotype and placement. With ``opts.scan_normal_match`` (a single view) only body
     vertices the scan's camera could have seen are matched to the scan: those facing the mean of the
-    scan's normals and unoccluded along it (:func:`meshreg.geometry.visible_from`, ``VIEW_PIXEL``
-    cells); otherwise the occluded parts of the body are pulled onto whatever occludes them (measured
+    scan's normals and unoccluded along it (:func:`meshreg.geometry.camera_of`: orthographic or, where the scan
+    shows one, a pinhole camera's; ``VIEW_PIXEL`` cells); otherwise the occluded parts of the body are pulled onto whatever occludes them (measured
     on 4 single views from behind: refined from the truth, the body drifted 12-31 mm V2V away, the
     head turning up to 33 degrees; now 3-13 mm). ``correspondences`` (V, 3) with ``weights`` (V,)
     (a registration's or LVD's) pull the body at first and fade out over ``scan_corr_rounds``.
@@ -648,7 +648,7 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
         on_rim = np.full(len(pts), -1)
         on_rim[rim[0]] = np.arange(len(rim[0]))
     match_normals = n_t is not None and opts.scan_normal_match
-    camera = geometry.camera_of(normals[pick]) if match_normals else None
+    camera = geometry.camera_of(normals[pick], pts) if match_normals else None
     everything = np.arange(1, prob.pose.shape[0])
     corr = None if correspondences is None else (torch.as_tensor(correspondences), torch.as_tensor(
         np.ones(len(correspondences)) if weights is None else weights))
@@ -672,7 +672,7 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
             else:
                 v = prob.params().vertices(canonical=True)
             vn = geometry.vertex_normals(v, faces)
-            camera_sees = geometry.visible_from(v, vn, *camera, VIEW_PIXEL)
+            camera_sees = camera.sees(v, vn, VIEW_PIXEL)
             if sub is not None:
                 v, vn, camera_sees = v[sub], vn[sub], camera_sees[sub]
             # nearest among the k nearest whose normals agree (no front-to-back matches)

@@ -1,6 +1,8 @@
 """Small geometry helpers on numpy arrays: edges, normals, borders, sampling, neighbours."""
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -110,21 +112,82 @@ def view_axes(view: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return right, np.cross(view, right)
 
 
-def camera_of(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(view, right, up) unit (3,): the orthographic camera a single-view scan was taken from, looking
-    along minus the mean of its normals (N, 3); the axes as :func:`visible_from` takes them."""
-    view = np.asarray(normals, np.float64).mean(axis=0)
+class Camera(NamedTuple):
+    """The camera a single-view scan was taken from: unit axes (3,), ``view`` from the scene toward the camera
+    and the image's ``right`` and ``up``, and ``eye`` (3,), a pinhole camera's centre (None: orthographic)."""
+    view: np.ndarray
+    right: np.ndarray
+    up: np.ndarray
+    eye: np.ndarray | None = None
+
+    def sees(self, points: np.ndarray, normals: np.ndarray, pixel: float, min_cos: float = 0.05) -> np.ndarray:
+        """:func:`visible_from` with this camera."""
+        return visible_from(points, normals, self.view, self.right, self.up, pixel, min_cos, eye=self.eye)
+
+
+# the distances (metres, from the scan's centroid along its mean normal) tried for a pinhole camera's eye (camera_of)
+EYE_DISTANCES = (0.8, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0, 6.0)
+# a pinhole eye is taken where it leaves under this share of the points an orthographic camera leaves facing away from it
+# (and EYE_MIN_GAIN fewer of all the points): measured on 8 depth-camera views 2 m away and 8 orthographic ones of
+# ``benchmarks/case_set.py``, the eye at 1.5-4 m left 0-0.6% facing away against 0.1-1.7% orthographic, and on the
+# orthographic views no eye did better than the orthographic camera (BENCHMARKS "Session 50")
+EYE_RATIO, EYE_MIN_GAIN = 0.5, 5e-4
+FACING_AWAY_COS = -0.05  # a point whose normal's cosine with its ray to the camera is below this faces away from it
+
+
+def facing_away(points: np.ndarray, normals: np.ndarray, view: np.ndarray, centre: np.ndarray, distances) -> np.ndarray:
+    """(D,) the share of the points (N, 3) whose normals (N, 3) face away from a camera (their cosine with the ray to
+    it below ``FACING_AWAY_COS``), for a pinhole camera at each of ``distances`` (D,) from ``centre`` (3,) along
+    ``view`` (3,, unit); an infinite distance is the orthographic camera looking along -``view``."""
+    rel = centre - points  # the ray to an eye at distance d is rel + d * view
+    a, b = np.einsum("nd,nd->n", normals, rel), normals @ view
+    q, r = np.einsum("nd,nd->n", rel, rel), rel @ view
+    out = []
+    for d in distances:
+        cos = b if np.isinf(d) else (a + d * b) / np.sqrt(np.maximum(q + 2.0 * d * r + d * d, 1e-24))
+        out.append(np.mean(cos < FACING_AWAY_COS))
+    return np.array(out)
+
+
+def camera_of(normals: np.ndarray, points: np.ndarray | None = None) -> Camera:
+    """The camera a single-view scan was taken from, looking along minus the mean of its normals (N, 3): an
+    orthographic one, or with the scan's ``points`` (N, 3, metres) a pinhole one whose eye lies on that line from
+    the points' centroid at whichever of ``EYE_DISTANCES`` leaves the fewest points facing away from it, where that is
+    clearly fewer than the orthographic camera leaves (``EYE_RATIO``, ``EYE_MIN_GAIN``): a depth sensor 2 m from a
+    body sees its sides, the top of its head and its soles less than an orthographic camera does."""
+    normals = np.asarray(normals, np.float64)
+    view = normals.mean(axis=0)
     view = view / np.linalg.norm(view)
-    return (view, *view_axes(view))
+    right, up = view_axes(view)
+    if points is None or len(points) == 0:
+        return Camera(view, right, up)
+    centre = np.asarray(points, np.float64).mean(axis=0)
+    *away, ortho = facing_away(np.asarray(points, np.float64), normals, view, centre, EYE_DISTANCES + (np.inf,))
+    k = int(np.argmin(away))
+    if away[k] < EYE_RATIO * ortho and ortho - away[k] > EYE_MIN_GAIN:
+        return Camera(view, right, up, centre + EYE_DISTANCES[k] * view)
+    return Camera(view, right, up)
 
 
 def visible_from(points: np.ndarray, normals: np.ndarray, view: np.ndarray, right: np.ndarray, up: np.ndarray,
-                 pixel: float, min_cos: float = 0.05) -> np.ndarray:
-    """(N,) bool: the points (N, 3) an orthographic camera looking along -``view`` sees (image axes
-    ``right``, ``up``; all unit (3,)): in each ``pixel``-sized cell (a z-buffer) the front-most, those
-    within 1.5 cells of it whose normals (N, 3) face the camera (cosine above ``min_cos``)."""
-    image = np.stack([points @ right, points @ up], axis=1)
-    return front_most(image, points @ view, pixel) & (normals @ view > min_cos)
+                 pixel: float, min_cos: float = 0.05, eye: np.ndarray | None = None, focal: float | None = None) -> np.ndarray:
+    """(N,) bool: the points (N, 3) a camera looking along -``view`` sees (image axes ``right``, ``up``; all unit
+    (3,)): in each ``pixel``-sized cell (a z-buffer) the front-most, those within 1.5 cells of it whose normals
+    (N, 3) face the camera (cosine above ``min_cos``). Orthographic, or with ``eye`` (3,) a pinhole camera there:
+    rays through the eye, cells ``pixel`` wide at depth ``focal`` (default: the points' mean depth), normals facing
+    each point's ray."""
+    if eye is None:
+        image = np.stack([points @ right, points @ up], axis=1)
+        return front_most(image, points @ view, pixel) & (normals @ view > min_cos)
+    ray = points - eye  # (N, 3)
+    depth = -(ray @ view)  # along the optical axis, > 0 in front of the camera
+    ahead = depth > 1e-6
+    seen = np.zeros(len(points), bool)
+    if ahead.any():
+        image = np.stack([ray[ahead] @ right, ray[ahead] @ up], axis=1) / depth[ahead, None] * (depth[ahead].mean() if focal is None else focal)
+        seen[ahead] = front_most(image, -depth[ahead], pixel)
+    facing = -np.einsum("nd,nd->n", normals, ray) / np.maximum(np.linalg.norm(ray, axis=1), 1e-12) > min_cos
+    return seen & facing
 
 
 def front_most(image: np.ndarray, nearness: np.ndarray, pixel: float) -> np.ndarray:

@@ -156,14 +156,7 @@ def visible_from_point(points, normals, centre, azimuth_deg: float, distance: fl
     back = np.array([np.cos(a), np.sin(a), 0.0])  # from the centre toward the camera
     eye = np.asarray(centre, np.float64) + distance * back
     right, up = np.array([-np.sin(a), np.cos(a), 0.0]), np.array([0.0, 0.0, 1.0])
-    ray = points - eye  # (N, 3)
-    depth = -(ray @ back)  # along the optical axis, > 0 in front of the camera
-    ahead = depth > 1e-6
-    seen = np.zeros(len(points), bool)
-    image = np.stack([ray[ahead] @ right, ray[ahead] @ up], axis=1) / depth[ahead, None] * distance
-    seen[ahead] = geometry.front_most(image, -depth[ahead], pixel)
-    facing = -np.einsum("nd,nd->n", normals, ray) / np.maximum(np.linalg.norm(ray, axis=1), 1e-12) > min_cos
-    return seen & facing
+    return geometry.visible_from(points, normals, back, right, up, pixel, min_cos, eye=eye, focal=distance)
 
 
 def _add_floor(pts, nrm, verts, rng, density=20000):
