@@ -1,7 +1,7 @@
 """The hybrid on a fixed set of synthetic cases, V2V and seconds per case: the set used to judge a change
 to the hybrid (it is chaotic: a change is judged on many cases, not one).
 
-    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|depth|views|stance_views|stances|stances2|booth|sparse|scenes|fresh|unseen|meshes|poses|reversed|mixed] [--seeds A,B] [--json OUT]
+    .venv/bin/python benchmarks/case_set.py [--set full|wide|single|depth|depth_fresh|views|stance_views|stances|stances2|booth|sparse|scenes|fresh|unseen|meshes|poses|reversed|mixed] [--seeds A,B] [--json OUT]
 
 Cases are :mod:`lvd_eval`'s (3 mm noise, any facing, 40k points): ``full``: the 9 held-out full scans
 (rest, everyday, wide; seeds 5000+) and the wide scans of the dev seeds 6000-6400 (15); ``single``: the
@@ -22,7 +22,8 @@ structured poses (``poses.STANCES``: T-pose, sitting, squat, arms up, walking; s
 ``reversed``: scans whose normals point inward, ``meshes``' 6 remeshed scans (``mesh_detail`` 1) with their faces wound the
 other way and ``scenes``' 3 everyday point clouds plus 3 wide ones (seeds 7110-7112) with their normals negated, first run in session 29;
 ``mixed``: ``reversed``' 6 mesh scans with each face wound at random, first run in session 29 (``--as-is``: the control of both).
-``views``: 12 fresh orthographic single views (everyday poses, any facing, seeds 9400-9411), first run in session 39 (no
+``depth_fresh``: 12 fresh depth-camera views (everyday poses, any facing, seeds 12000-12011, the camera 1.5, 2 and 3 m
+away in turn), first run in session 50 (no rule was tuned on them before). ``views``: 12 fresh orthographic single views (everyday poses, any facing, seeds 9400-9411), first run in session 39 (no
 rule was tuned on them before). ``stances``: 16 full scans (40k points, 3 mm noise, any facing) of 8 more structured
 poses (``poses.AIMED_STANCES``: arms crossed, hands on hips, hands behind the head, kneeling, a lunge, bending forward, a
 knee raised, an arm reaching up; seeds 10000-10001), first run in session 40; ``stances2``: the same stances on other bodies
@@ -111,6 +112,10 @@ def case_list(which: str) -> list:
     elif which == "stance_views":  # first run in session 41: the stances of "stances" as orthographic single views, other bodies
         base = SynthOptions(kind="partial", n_points=40_000, noise_mm=3.0, yaw_deg=None)
         out += [(f"view_{st}", dataclasses.replace(base, stance=st), s) for st in AIMED_STANCES for s in (10200, 10201)]
+    elif which == "depth_fresh":  # first run in session 50: 12 fresh depth-camera views, the camera 1.5 / 2 / 3 m away in turn
+        base = SynthOptions(kind="partial", n_points=40_000, wideness=0.35, noise_mm=3.0, yaw_deg=None)
+        out += [(f"depth_fresh_{(1.5, 2.0, 3.0)[k % 3]:g}m", dataclasses.replace(base, camera_m=(1.5, 2.0, 3.0)[k % 3]), s)
+                for k, s in enumerate(range(12000, 12012))]
     elif which == "views":  # first run in session 39: 12 fresh orthographic single views (everyday poses, any facing)
         base = SynthOptions(kind="partial", n_points=40_000, wideness=0.35, noise_mm=3.0, yaw_deg=None)
         out += [("view_partial", base, s) for s in range(9400, 9412)]
