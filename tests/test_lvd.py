@@ -242,7 +242,7 @@ def test_single_view_rest_pose_keeps_nicp_alone_when_it_barely_moved():
     case = body_case(1051, SynthOptions(kind="partial", n_points=40_000))
     reg = register(case.scan)
     pa = reg.info["prealign"]
-    assert pa["scan_one_sidedness"] > hybrid.PARTIAL_SIDEDNESS
+    assert pa["scan_one_sidedness"] > hybrid.PARTIAL_SIDEDNESS and pa["camera"] == {"kind": "orthographic"}, pa
     assert pa["hybrid_choice"] == "nicp" and pa["nicp_mean_move_m"] < hybrid.SINGLE_VIEW_MAX_MOVE, pa
     assert np.linalg.norm(reg.vertices - case.gt, axis=1).mean() < 0.01
 

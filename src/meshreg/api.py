@@ -388,6 +388,16 @@ def _scan_camera(points: np.ndarray, normals: np.ndarray):
     return _CAMERAS[0][3]
 
 
+def camera_report(points: np.ndarray, normals: np.ndarray) -> dict:
+    """The report's ``camera`` of a single view (points (N, 3) canonical metres, normals (N, 3)): the camera
+    :func:`view_score` judges through (:func:`meshreg.geometry.camera_of`), ``{"kind": "orthographic"}`` or
+    ``{"kind": "pinhole", "eye_distance_m": ...}`` (from the points' centroid)."""
+    camera = _scan_camera(points, normals)
+    if camera.eye is None:
+        return {"kind": "orthographic"}
+    return {"kind": "pinhole", "eye_distance_m": round(float(np.linalg.norm(camera.eye - points.mean(axis=0))), 2)}
+
+
 def view_score(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, normals: np.ndarray) -> float:
     """:func:`fit_score` for a single-view scan: points (N, 3) with normals (N, 3) against the part of
     the fit (V, 3) its camera sees (:func:`meshreg.geometry.camera_of`: facing the mean of the scan's normals and

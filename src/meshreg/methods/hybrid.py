@@ -709,7 +709,7 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
     ``scan_keep_curvature`` on full scans; ``full_moves``: the repaired body is tried with the moves of
     :func:`moves_refined_fully` (None when none is kept)."""
     from meshreg import anny_fit, body
-    from meshreg.api import _nicp_pipeline, fit_score, relative_score, run_nicp, view_score
+    from meshreg.api import _nicp_pipeline, camera_report, fit_score, relative_score, run_nicp, view_score
 
     sided = one_sidedness(target.normals)
     partial = sided > PARTIAL_SIDEDNESS
@@ -846,6 +846,8 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
     bent = max_limb_deg(params)
     info["anny_max_joint_deg"] = round(bent, 1)
     info["scan_one_sidedness"] = round(sided, 3)
+    if partial:
+        info["camera"] = camera_report(target.points, target.normals)
     # NICP alone from the rest template: competitive near the rest pose (no limb twist to find)
     # and a last resort when the learned start looks wrong
     mild = bent < MILD_POSE_DEG and (partial or score > MILD_FALLBACK_SCORE)
