@@ -128,9 +128,9 @@ class Camera(NamedTuple):
 # the distances (metres, from the scan's centroid along its mean normal) tried for a pinhole camera's eye (camera_of)
 EYE_DISTANCES = (0.8, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0, 6.0)
 # a pinhole eye is taken where it leaves under this share of the points an orthographic camera leaves facing away from it
-# (and EYE_MIN_GAIN fewer of all the points): measured on 8 depth-camera views 2 m away and 8 orthographic ones of
-# ``benchmarks/case_set.py``, the eye at 1.5-4 m left 0-0.6% facing away against 0.1-1.7% orthographic, and on the
-# orthographic views no eye did better than the orthographic camera (BENCHMARKS "Session 50")
+# (and EYE_MIN_GAIN fewer of all the points): measured on the views of ``benchmarks/case_set.py`` as prepared, an eye at
+# 1.5-4 m on 21 of 24 depth-camera views 2 m away (0-0.6% of their points facing away from it, 0.1-1.7% from an orthographic
+# camera) and on none of 60 orthographic views (BENCHMARKS "Session 50")
 EYE_RATIO, EYE_MIN_GAIN = 0.5, 5e-4
 FACING_AWAY_COS = -0.05  # a point whose normal's cosine with its ray to the camera is below this faces away from it
 
@@ -184,7 +184,8 @@ def visible_from(points: np.ndarray, normals: np.ndarray, view: np.ndarray, righ
     ahead = depth > 1e-6
     seen = np.zeros(len(points), bool)
     if ahead.any():
-        image = np.stack([ray[ahead] @ right, ray[ahead] @ up], axis=1) / depth[ahead, None] * (depth[ahead].mean() if focal is None else focal)
+        scale = depth[ahead].mean() if focal is None else focal
+        image = np.stack([ray[ahead] @ right, ray[ahead] @ up], axis=1) / depth[ahead, None] * scale
         seen[ahead] = front_most(image, -depth[ahead], pixel)
     facing = -np.einsum("nd,nd->n", normals, ray) / np.maximum(np.linalg.norm(ray, axis=1), 1e-12) > min_cos
     return seen & facing
