@@ -921,7 +921,7 @@ def test_arm_reset_on_a_single_view():
     bent = AnnyParams.neutral()
     bent.pose[:] = p.pose
     bent.pose[labels.index("lowerarm01.R")] = [-1.6, 0.0, 0.0]  # the elbow folded 90 degrees, the forearm forward, hidden
-    judge = lambda v: view_score(v, faces, scan.points, scan.normals)
+    judge = lambda v: view_score(v, faces, scan.points, scan.camera)
     opts = anny_fit.FitOptions(scan_rounds=4, scan_normal_match=True)
     bent = anny_fit.refine_to_scan(bent, scan.points, None, None, opts, normals=scan.normals)  # as the hybrid has it
     s_bent = judge(bent.vertices(canonical=True))
@@ -974,7 +974,7 @@ def test_single_view_repair_flips_a_body_fitted_facing_backwards():
     normals = geometry.vertex_normals(truth, faces)
     seen = visible_from(truth, normals, -70.0)  # from the front and a little to the side (Anny faces -y)
     scan = target_from_points(points=truth[seen], normals=normals[seen])
-    judge = lambda v: view_score(v, faces, scan.points, scan.normals)
+    judge = lambda v: view_score(v, faces, scan.points, scan.camera)
     opts = anny_fit.FitOptions(scan_rounds=4, scan_normal_match=True)
     backwards = hybrid.limb_move(p, hybrid.FLIP, opts, Deadline())  # the wrong facing, on the true skeleton
     backwards = anny_fit.refine_to_scan(backwards, scan.points, None, None, opts, normals=scan.normals)  # as the hybrid has it
@@ -1070,7 +1070,7 @@ def test_single_view_refinement_keeps_the_truth():
     assert err(refined) < 0.005, err(refined)  # 2.3 mm; before, 8.2
     turned = dataclasses.replace(truth, pose=truth.pose.copy())
     turned.pose[body.bone_labels().index("neck01"), 2] += 0.6
-    score = lambda params: view_score(params.vertices(canonical=True), body.faces(), scan.points, scan.normals)
+    score = lambda params: view_score(params.vertices(canonical=True), body.faces(), scan.points, scan.camera)
     assert score(truth) < score(turned), (score(truth), score(turned))
 
 

@@ -236,7 +236,7 @@ def test_a_scans_camera_is_found_pinhole_or_orthographic(dtype):
     and feet) seen by it from 2 m get an eye near there (the camera sees past their horizontal rims: many seen points
     face away from an orthographic camera's gaze, none from the eye); the halves an orthographic camera sees get none;
     either way the view is the mean normal's."""
-    from meshreg import api, geometry
+    from meshreg import api, geometry, prepare
 
     rng = np.random.default_rng(0)
     n = rng.normal(size=(20000, 3))
@@ -255,9 +255,12 @@ def test_a_scans_camera_is_found_pinhole_or_orthographic(dtype):
             assert abs(np.linalg.norm(cam.eye - p.mean(axis=0)) - np.linalg.norm(eye - p.mean(axis=0))) < 0.3, cam.eye
             assert np.array_equal(cam.sees(pts, n, 0.01), geometry.visible_from(pts, n, *cam[:3], 0.01, eye=cam.eye))
     assert geometry.camera_of(n[pinhole]).eye is None  # without its points: orthographic, as before
-    report = api.camera_report(pts[pinhole], n[pinhole])  # the report's entry
+    target = prepare.target_from_points(pts[pinhole], n[pinhole])  # found once, on the target: the report's entry
+    assert target.camera is target.camera and np.array_equal(target.camera.eye, geometry.camera_of(n[pinhole], pts[pinhole]).eye)
+    report = api.camera_report(target.points, target.camera)
     assert report["kind"] == "pinhole" and abs(report["eye_distance_m"] - 2.0) < 0.3, report
-    assert api.camera_report(pts[ortho], n[ortho]) == {"kind": "orthographic"}
+    target = prepare.target_from_points(pts[ortho], n[ortho])
+    assert api.camera_report(target.points, target.camera) == {"kind": "orthographic"}
 
 
 def test_a_depth_views_camera_sees_what_the_scan_shows(anny):

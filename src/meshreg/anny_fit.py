@@ -579,7 +579,7 @@ def fit_joints(params: AnnyParams, target: np.ndarray, opts: FitOptions | None =
 def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.ndarray | None = None,
                    weights: np.ndarray | None = None, opts: FitOptions | None = None,
                    deadline: Deadline | None = None, normals: np.ndarray | None = None, stop=None,
-                   border: np.ndarray | None = None, outward: np.ndarray | None = None) -> AnnyParams:
+                   border: np.ndarray | None = None, outward: np.ndarray | None = None, camera=None) -> AnnyParams:
     """ICP rounds of the parametric body on scan points (N, 3), canonical metres.
 
     Each round matches scan points to their nearest body vertices (point to point) and body
@@ -588,8 +588,9 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
     ``opts.scan_normal_match`` both matchings skip pairs whose normals disagree), then runs
     L-BFGS on pose, phenotype and placement. With ``opts.scan_normal_match`` (a single view) only body
     vertices the scan's camera could have seen are matched to the scan: those facing the mean of the
-    scan's normals and unoccluded along it (:func:`meshreg.geometry.camera_of`: orthographic or, where the scan
-    shows one, a pinhole camera's; ``VIEW_PIXEL`` cells); otherwise the occluded parts of the body are pulled onto whatever occludes them (measured
+    scan's normals and unoccluded along it (``camera``, a :class:`meshreg.geometry.Camera`, or if None
+    :func:`meshreg.geometry.camera_of` all the points: orthographic or, where the scan shows one, a pinhole camera's;
+    ``VIEW_PIXEL`` cells); otherwise the occluded parts of the body are pulled onto whatever occludes them (measured
     on 4 single views from behind: refined from the truth, the body drifted 12-31 mm V2V away, the
     head turning up to 33 degrees; now 3-13 mm). ``correspondences`` (V, 3) with ``weights`` (V,)
     (a registration's or LVD's) pull the body at first and fade out over ``scan_corr_rounds``.
@@ -648,7 +649,8 @@ def refine_to_scan(params: AnnyParams, points: np.ndarray, correspondences: np.n
         on_rim = np.full(len(pts), -1)
         on_rim[rim[0]] = np.arange(len(rim[0]))
     match_normals = n_t is not None and opts.scan_normal_match
-    camera = geometry.camera_of(normals[pick], pts) if match_normals else None
+    if match_normals and camera is None:
+        camera = geometry.camera_of(normals, points)
     everything = np.arange(1, prob.pose.shape[0])
     corr = None if correspondences is None else (torch.as_tensor(correspondences), torch.as_tensor(
         np.ones(len(correspondences)) if weights is None else weights))

@@ -370,45 +370,26 @@ def _scan_index(points: np.ndarray) -> tuple[cKDTree, float]:
     return _SCANS[0][2], _SCANS[0][3]
 
 
-_CAMERAS: list = []  # [(points, normals, a fingerprint of both, their geometry.Camera)], the last few single views scored
-
-
-def _scan_camera(points: np.ndarray, normals: np.ndarray):
-    """:func:`meshreg.geometry.camera_of` a single view's points (N, 3) and normals (N, 3), kept for the last 4 pairs
-    (found as :func:`_scan_index` finds its trees)."""
-    from meshreg import geometry
-
-    step = max(1, len(points) // 97)
-    mark = points[::step].tobytes() + normals[::step].tobytes()
-    for p, n, m, camera in _CAMERAS:
-        if p is points and n is normals and m == mark:
-            return camera
-    _CAMERAS.insert(0, (points, normals, mark, geometry.camera_of(normals, points)))
-    del _CAMERAS[4:]
-    return _CAMERAS[0][3]
-
-
-def camera_report(points: np.ndarray, normals: np.ndarray) -> dict:
-    """The report's ``camera`` of a single view (points (N, 3) canonical metres, normals (N, 3)): the camera
-    :func:`view_score` judges through (:func:`meshreg.geometry.camera_of`), ``{"kind": "orthographic"}`` or
-    ``{"kind": "pinhole", "eye_distance_m": ...}`` (from the points' centroid)."""
-    camera = _scan_camera(points, normals)
+def camera_report(points: np.ndarray, camera) -> dict:
+    """The report's ``camera`` of a single view (points (N, 3) canonical metres) seen by ``camera`` (a
+    :class:`meshreg.geometry.Camera`, the target's :attr:`meshreg.prepare.Target.camera`): ``{"kind": "orthographic"}``
+    or ``{"kind": "pinhole", "eye_distance_m": ...}`` (from the points' centroid)."""
     if camera.eye is None:
         return {"kind": "orthographic"}
     return {"kind": "pinhole", "eye_distance_m": round(float(np.linalg.norm(camera.eye - points.mean(axis=0))), 2)}
 
 
-def view_score(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, normals: np.ndarray) -> float:
-    """:func:`fit_score` for a single-view scan: points (N, 3) with normals (N, 3) against the part of
-    the fit (V, 3) its camera sees (:func:`meshreg.geometry.camera_of`: facing the mean of the scan's normals and
-    unoccluded along it, orthographic or, where the scan shows one, a pinhole camera's), not
+def view_score(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, camera) -> float:
+    """:func:`fit_score` for a single-view scan: points (N, 3) against the part of the fit (V, 3) its
+    ``camera`` (a :class:`meshreg.geometry.Camera`, the target's :attr:`meshreg.prepare.Target.camera`: facing the
+    mean of the scan's normals, orthographic or, where the scan shows one, a pinhole camera's) sees unoccluded, not
     against the whole fit. On single views ``fit_score`` rewards bodies that bring their unseen side
     near the seen points (measured on 4 views from behind: the truth scored 36-52 mm, drifted fits
     26-32); this one does not (the truth 11-23)."""
     from meshreg import geometry
     from meshreg.anny_fit import VIEW_PIXEL
 
-    seen = _scan_camera(points, normals).sees(vertices, geometry.vertex_normals(vertices, faces), VIEW_PIXEL)
+    seen = camera.sees(vertices, geometry.vertex_normals(vertices, faces), VIEW_PIXEL)
     return fit_score(vertices, points, seen)
 
 

@@ -62,7 +62,8 @@ def fit(source: Scan | str, offsets: bool = False, units: str = "auto", up: str 
     timings["fit"] = time.perf_counter() - t
     if scan_target is not None and opts.scan_rounds > 0:
         t = time.perf_counter()
-        params = anny_fit.refine_to_scan(params, scan_target.points, target, weights, opts, deadline, scan_target.normals)
+        params = anny_fit.refine_to_scan(params, scan_target.points, target, weights, opts, deadline, scan_target.normals,
+                                         camera=scan_target.camera)
         timings["scan_refinement"] = time.perf_counter() - t
     if offsets:
         deadline.check("the Anny+D offsets")

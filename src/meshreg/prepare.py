@@ -6,6 +6,7 @@ units and frame with :meth:`Frame.to_scan`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -67,6 +68,13 @@ class Target:
     outward: np.ndarray | None = None
     normals_flipped: bool = False
     apart: np.ndarray | None = None
+
+    @functools.cached_property
+    def camera(self) -> geometry.Camera:
+        """The camera a single view was taken from (:func:`meshreg.geometry.camera_of` all its points and normals),
+        found once: what the refinement matches through, :func:`meshreg.api.view_score` judges through and the
+        report names (they found it each on their own before, and on 1 of 24 dev depth views disagreed)."""
+        return geometry.camera_of(self.normals, self.points)
 
     @property
     def main_points(self) -> np.ndarray:

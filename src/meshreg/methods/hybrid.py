@@ -414,7 +414,7 @@ def refined_on_scan(params, target, opts, deadline, stop=None):
     from meshreg import anny_fit
 
     return anny_fit.refine_to_scan(params, target.points, None, None, opts, deadline, target.normals, stop=stop,
-                                   border=target.border, outward=target.outward)
+                                   border=target.border, outward=target.outward, camera=target.camera)
 
 
 def rest_gain(params, name: str) -> float:
@@ -717,7 +717,7 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
     # (measured on 18 dev views: mean 31.9 -> 27.8 mm); the thresholds below stay on fit_score's scale
     if partial:
         faces = body.faces()
-        judge = lambda v: view_score(v, faces, target.points, target.normals)
+        judge = lambda v: view_score(v, faces, target.points, target.camera)
     else:
         judge = lambda v: fit_score(v, target.points)
     rough = {}  # fit_score of each view's fit and of the refined body ("body"), for the thresholds
@@ -765,7 +765,8 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
         if fits[best][4] is None:  # refine the best on the scan's surface
             t = time.perf_counter()
             _, params, v, conf, _ = fits[best]
-            params = anny_fit.refine_to_scan(params, target.points, v, conf, fo, deadline, target.normals, border=target.border, outward=target.outward)
+            params = anny_fit.refine_to_scan(params, target.points, v, conf, fo, deadline, target.normals, border=target.border,
+                                             outward=target.outward, camera=target.camera)
             body_v = params.vertices(canonical=True)
             fits[best][4] = (judge(body_v), params, body_v)
             rough["body"] = fits[best][4][0] if not partial else fit_score(body_v, target.points)
@@ -847,7 +848,7 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
     info["anny_max_joint_deg"] = round(bent, 1)
     info["scan_one_sidedness"] = round(sided, 3)
     if partial:
-        info["camera"] = camera_report(target.points, target.normals)
+        info["camera"] = camera_report(target.points, target.camera)
     # NICP alone from the rest template: competitive near the rest pose (no limb twist to find)
     # and a last resort when the learned start looks wrong
     mild = bent < MILD_POSE_DEG and (partial or score > MILD_FALLBACK_SCORE)
