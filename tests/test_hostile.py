@@ -89,6 +89,9 @@ def test_hostile_options_and_side_files(tmp_path, rng):
         "negative budget": ["--max-seconds", "-3"],
         "out is in": ["-o", str(scan)],
         "bad out ext": ["-o", str(tmp_path / "x.docx")],
+        "camera eye not three numbers": ["--camera-eye", "1,2"],
+        "camera eye not finite": ["--camera-eye", "nan,0,1"],
+        "camera eye among the points": ["--camera-eye", "0,0.1,0.8"],
     }
     for name, extra in cases.items():
         args = ["register", str(scan), "-o", str(tmp_path / "o.ply"), "-q"] + extra

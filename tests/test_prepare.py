@@ -145,3 +145,40 @@ def test_a_small_object_beside_the_body_is_kept_apart_from_what_lvd_sees(anny):
     np.testing.assert_array_equal(target.apart, in_ball)
     plain = prepare.prepare_target(case.scan, prepare.make_frame(case.scan), rng=np.random.default_rng(0))
     assert plain.apart is None and plain.main_points is plain.points
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_a_given_camera_eye_orients_normals_and_is_the_views_camera(rng, dtype):
+    """``camera_eye`` (the scan's units and frame): an ellipsoid's view from a pinhole camera 1.5 m away, in millimetres
+    with its up axis along y, without normals, gets every estimated normal facing the eye (the truth's sign) and
+    the eye, in canonical metres, as its camera; with its own normals the eye only checks them. An eye among the points,
+    one the scan's normals face away from, or not three finite numbers is refused in one line."""
+    from scipy.spatial import cKDTree
+
+    from meshreg.errors import MeshregError
+    from meshreg.synth import visible_from_point
+
+    p, n = _ellipsoid(rng, 20000, noise=0.0)
+    seen = visible_from_point(p, n, np.zeros(3), 30.0, 1.5, pixel=0.01)
+    eye_m = 1.5 * np.array([np.cos(np.pi / 6), np.sin(np.pi / 6), 0.0])
+    y_up = lambda a: a[:, [0, 2, 1]] * [1, 1, -1]  # z up -> y up (a right-handed turn)
+    pts, eye = (1000 * y_up(p[seen])).astype(dtype), 1000 * y_up(eye_m[None])[0]
+    frame = prepare.make_frame(Scan(points=pts), "mm", "y")
+    target = prepare.prepare_target(Scan(points=pts), frame, remove_floor=False, camera_eye=eye)
+    assert np.allclose(target.eye, frame.to_canonical(eye))
+    assert np.isclose(np.linalg.norm(target.eye - frame.to_canonical(pts).mean(0)), np.linalg.norm(eye_m - p[seen].mean(0)), atol=1e-4)
+    assert np.array_equal(target.camera.eye, target.eye) and np.allclose(target.camera.view, geometry._normalise(target.eye - target.points.mean(0)))
+    truth = geometry._normalise(frame.vectors_to_canonical(y_up(n[seen])))
+    _, near = cKDTree(frame.to_canonical(pts)).query(target.points)
+    assert np.mean(np.einsum("nd,nd->n", target.normals, truth[near]) > 0) > 0.999
+    with_normals = Scan(points=pts, normals=y_up(n[seen]).astype(dtype))
+    kept = prepare.prepare_target(with_normals, frame, remove_floor=False, camera_eye=eye)
+    assert np.array_equal(kept.eye, target.eye) and not kept.normals_flipped
+    for bad, why in ((eye * [-1, 1, -1], "face the camera eye"), (pts[0], "from the scan's points"), ([1.0, 2.0], "three finite"),
+                     ([np.nan, 0, 0], "three finite"), ("x", "three finite")):
+        with pytest.raises(MeshregError, match=why):
+            prepare.prepare_target(with_normals, frame, remove_floor=False, camera_eye=bad)
+    whole = Scan(points=(1000 * y_up(p)).astype(dtype))  # all round: half of it hidden from the eye
+    with pytest.raises(MeshregError, match="behind others"):
+        prepare.prepare_target(whole, frame, remove_floor=False, camera_eye=eye)
+    assert prepare.seen_from_eye(frame.to_canonical(pts), target.eye) > 0.8 > 0.5 > prepare.seen_from_eye(frame.to_canonical(whole.points), target.eye)

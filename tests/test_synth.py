@@ -257,10 +257,10 @@ def test_a_scans_camera_is_found_pinhole_or_orthographic(dtype):
     assert geometry.camera_of(n[pinhole]).eye is None  # without its points: orthographic, as before
     target = prepare.target_from_points(pts[pinhole], n[pinhole])  # found once, on the target: the report's entry
     assert target.camera is target.camera and np.array_equal(target.camera.eye, geometry.camera_of(n[pinhole], pts[pinhole]).eye)
-    report = api.camera_report(target.points, target.camera)
-    assert report["kind"] == "pinhole" and abs(report["eye_distance_m"] - 2.0) < 0.3, report
+    report = api.camera_report(target)
+    assert report["kind"] == "pinhole" and abs(report["eye_distance_m"] - 2.0) < 0.3 and not report["given"], report
     target = prepare.target_from_points(pts[ortho], n[ortho])
-    assert api.camera_report(target.points, target.camera) == {"kind": "orthographic"}
+    assert api.camera_report(target) == {"kind": "orthographic"}
 
 
 def test_a_depth_views_camera_sees_what_the_scan_shows(anny):

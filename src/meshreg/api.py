@@ -27,6 +27,7 @@ def register(
     progress: bool = False,
     seed: int = 0,
     max_seconds: float | None = None,
+    camera_eye=None,
 ) -> Registration:
     """Fit ``template`` to ``scan``; the result is in the scan's own units and frame.
 
@@ -41,11 +42,14 @@ def register(
     landmarks: a JSON path, or (idx (L,), points (L, 3)) in the scan's units and frame.
     options: method options (:class:`~meshreg.methods.nicp.NicpOptions` for ``nicp``).
     max_seconds: stop with a :class:`MeshregError` once this wall time is spent.
+    camera_eye: (3,) where the depth camera of a single view stood, in the scan's units and frame (a depth
+    sensor's own frame: the origin), when known: the view is then seen through it, and normals the scan lacks
+    are turned toward it (:func:`meshreg.prepare.prepare_target`); otherwise the camera is found from the scan.
     """
-    return _register(scan, template, method, landmarks, units, up, options, progress, seed, Deadline(max_seconds))[0]
+    return _register(scan, template, method, landmarks, units, up, options, progress, seed, Deadline(max_seconds), camera_eye)[0]
 
 
-def _register(scan, template, method, landmarks, units, up, options, progress, seed, deadline):
+def _register(scan, template, method, landmarks, units, up, options, progress, seed, deadline, camera_eye=None):
     """register(), also returning the prepared target and the frame: (Registration, Target, Frame)."""
     if method is not None and method not in METHODS:
         raise MeshregError(f"unknown method '{method}'; choose one of {', '.join(METHODS)}")
@@ -57,7 +61,7 @@ def _register(scan, template, method, landmarks, units, up, options, progress, s
         from meshreg import parallel
         from meshreg.template import ANNY_SIZE
 
-        ahead = parallel.beside(_scan_and_target, scan, units, up, ANNY_SIZE, seed)
+        ahead = parallel.beside(_scan_and_target, scan, units, up, ANNY_SIZE, seed, camera_eye)
     else:
         scan, timings["load_scan"] = _timed(lambda: scan if isinstance(scan, Scan) else load_scan(scan))
         deadline.check("loading the scan")
@@ -83,13 +87,13 @@ def _register(scan, template, method, landmarks, units, up, options, progress, s
 
     if target is None:
         target, timings["prepare"] = _timed(lambda: prepare.prepare_target(scan, frame, remove_floor=is_anny,
-                                                                           rng=np.random.default_rng(seed)))
+                                                                           rng=np.random.default_rng(seed), camera_eye=camera_eye))
     else:
         timings["prepare"] = took["prepare"]
     deadline.check("scan preparation")
     up_check = None
     if up == "auto" and tmpl.name == "anny":
-        frame, target, up_check = _resolve_up(scan, frame, target, tmpl, units, seed, deadline, timings, progress)
+        frame, target, up_check = _resolve_up(scan, frame, target, tmpl, units, seed, deadline, timings, progress, camera_eye)
 
     def done(reg):
         if up_check is not None:
@@ -142,21 +146,21 @@ def _timed(fn):
     return fn(), time.perf_counter() - t
 
 
-def _scan_and_target(scan, units, up, size, seed):
+def _scan_and_target(scan, units, up, size, seed, camera_eye=None):
     """What :func:`_register` does before the template on Anny's body (torch-free: it runs beside
     torch's import, :func:`meshreg.parallel.beside`): (Scan, Frame, Target, {"load_scan": s, "prepare": s}),
     the frame's units judged for a template ``size`` m tall."""
     scan, t_load = _timed(lambda: scan if isinstance(scan, Scan) else load_scan(scan))
     t = time.perf_counter()
     frame = prepare.make_frame(scan, units, up, expected_size_m=size)
-    target = prepare.prepare_target(scan, frame, remove_floor=True, rng=np.random.default_rng(seed))
+    target = prepare.prepare_target(scan, frame, remove_floor=True, rng=np.random.default_rng(seed), camera_eye=camera_eye)
     return scan, frame, target, {"load_scan": t_load, "prepare": time.perf_counter() - t}
 
 
 UP_SWITCH = 0.6  # up="auto" leaves z only for an axis whose start score is below this fraction of z's
 
 
-def _resolve_up(scan, frame, target, tmpl, units, seed, deadline, timings, progress=False):
+def _resolve_up(scan, frame, target, tmpl, units, seed, deadline, timings, progress=False, camera_eye=None):
     """``up="auto"`` on the Anny body: (frame, target, report entry or None). The z-up target is kept
     unless :func:`prepare.up_candidates` doubts it; then z and each candidate are scored (LVD's first
     view explained by Anny, ~2 s each) and, if the best scores below ``UP_SWITCH`` times z's, the
@@ -186,7 +190,7 @@ def _resolve_up(scan, frame, target, tmpl, units, seed, deadline, timings, progr
         best = "z"
     if best != "z":
         frame = prepare.make_frame(scan, units, best, expected_size_m=tmpl.size)
-        target = prepare.prepare_target(scan, frame, remove_floor=True, rng=np.random.default_rng(seed))
+        target = prepare.prepare_target(scan, frame, remove_floor=True, rng=np.random.default_rng(seed), camera_eye=camera_eye)
     timings["up_check"] = time.perf_counter() - t
     return frame, target, {"chosen": best, "start_scores_mm": scores}
 
@@ -370,13 +374,15 @@ def _scan_index(points: np.ndarray) -> tuple[cKDTree, float]:
     return _SCANS[0][2], _SCANS[0][3]
 
 
-def camera_report(points: np.ndarray, camera) -> dict:
-    """The report's ``camera`` of a single view (points (N, 3) canonical metres) seen by ``camera`` (a
-    :class:`meshreg.geometry.Camera`, the target's :attr:`meshreg.prepare.Target.camera`): ``{"kind": "orthographic"}``
-    or ``{"kind": "pinhole", "eye_distance_m": ...}`` (from the points' centroid)."""
+def camera_report(target) -> dict:
+    """The report's ``camera`` of a single view (a :class:`meshreg.prepare.Target`): the camera :func:`view_score`
+    judges through (:attr:`meshreg.prepare.Target.camera`), ``{"kind": "orthographic"}`` or ``{"kind": "pinhole",
+    "eye_distance_m": ..., "given": ...}`` (from the points' centroid; given: the caller's ``camera_eye``)."""
+    camera = target.camera
     if camera.eye is None:
         return {"kind": "orthographic"}
-    return {"kind": "pinhole", "eye_distance_m": round(float(np.linalg.norm(camera.eye - points.mean(axis=0))), 2)}
+    return {"kind": "pinhole", "eye_distance_m": round(float(np.linalg.norm(camera.eye - target.points.mean(axis=0))), 2),
+            "given": target.eye is not None}
 
 
 def view_score(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, camera) -> float:
@@ -435,7 +441,7 @@ def _is_partial(align_info: dict, target) -> bool:
 
     if "scores_are" in align_info:
         return align_info["scores_are"] == "view_score"
-    return target.normals is not None and one_sidedness(target.normals) > PARTIAL_SIDEDNESS
+    return target.eye is not None or (target.normals is not None and one_sidedness(target.normals) > PARTIAL_SIDEDNESS)
 
 
 def _body_score(align_info: dict) -> float | None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -41,6 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--units", default="auto", choices=("auto",) + UNITS, help=UNITS_HELP)
     r.add_argument("--up", default="auto", choices=UP_CHOICES, help="the scan's up axis; auto (default): z unless the scan "
                    "is about as long along x or y, then whichever explains it clearly best")
+    r.add_argument("--camera-eye", metavar="X,Y,Z", help="a depth camera's view: where the camera stood, in the scan's units and "
+                   "frame (a sensor's own frame: 0,0,0; a negative first value as --camera-eye=-1,0,2); without it the camera "
+                   "is found from the scan")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--max-seconds", type=float, default=None, help="stop cleanly (exit 2, nothing written) after this wall time")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -221,10 +225,11 @@ def cmd_register(args) -> int:
     if ext not in MESH_FORMATS + (".npy",):
         raise MeshregError(f"--out must end in one of {', '.join(MESH_FORMATS + ('.npy',))}; got '{ext or '(none)'}'")
     Deadline(args.max_seconds)  # validate before any work
+    eye = None if args.camera_eye is None else _three_numbers(args.camera_eye, "--camera-eye")
     t0 = time.perf_counter()
     reg = register(args.scan, template=args.template, method=args.method, landmarks=args.landmarks,
                    units=args.units, up=args.up, progress=not args.quiet, seed=args.seed,
-                   max_seconds=args.max_seconds)
+                   max_seconds=args.max_seconds, camera_eye=eye)
     reg.settings["cpu"] = _cpu_settings(args)
     write_registration(reg, args.out, args.report, args.png, forbid=(args.scan,), html=args.html, scan=args.scan)
     wall = time.perf_counter() - t0
@@ -235,6 +240,19 @@ def cmd_register(args) -> int:
     if not args.quiet:
         note_uncovered(reg)
     return 0
+
+
+def _three_numbers(text: str, flag: str) -> list:
+    """``"x,y,z"`` -> [x, y, z] (finite floats), or a one-line error naming ``flag``."""
+    from meshreg.errors import MeshregError
+
+    try:
+        values = [float(v) for v in text.replace(" ", ",").split(",") if v]
+    except ValueError:
+        values = []
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise MeshregError(f"{flag} must be three numbers x,y,z; got '{text}'")
+    return values
 
 
 def note_uncovered(reg) -> None:

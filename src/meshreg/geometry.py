@@ -169,6 +169,15 @@ def camera_of(normals: np.ndarray, points: np.ndarray | None = None) -> Camera:
     return Camera(view, right, up)
 
 
+def camera_at(eye: np.ndarray, points: np.ndarray) -> Camera:
+    """The pinhole camera whose eye (3,) is known (a depth sensor's own frame puts it at the origin), looking at the
+    centroid of the points (N, 3) it saw."""
+    eye = np.asarray(eye, np.float64)
+    view = eye - np.asarray(points, np.float64).mean(axis=0)
+    view = view / np.linalg.norm(view)
+    return Camera(view, *view_axes(view), eye)
+
+
 def visible_from(points: np.ndarray, normals: np.ndarray, view: np.ndarray, right: np.ndarray, up: np.ndarray,
                  pixel: float, min_cos: float = 0.05, eye: np.ndarray | None = None, focal: float | None = None) -> np.ndarray:
     """(N,) bool: the points (N, 3) a camera looking along -``view`` sees (image axes ``right``, ``up``; all unit

@@ -55,7 +55,8 @@ class Target:
     (:func:`meshreg.geometry.border_outward`), zero elsewhere; normals_flipped: the scan's normals
     (a mesh's from its faces' winding, or a point cloud's own) pointed inward and were turned round;
     apart: (N,) bool, the points of the small clusters kept apart from the main surface (:func:`_stray_mask`),
-    None where there are none.
+    None where there are none; eye: (3,) the depth camera's eye where the caller gave it (``camera_eye``, canonical
+    metres), None where it is found from the scan (:attr:`camera`).
     """
 
     points: np.ndarray
@@ -68,12 +69,16 @@ class Target:
     outward: np.ndarray | None = None
     normals_flipped: bool = False
     apart: np.ndarray | None = None
+    eye: np.ndarray | None = None
 
     @functools.cached_property
     def camera(self) -> geometry.Camera:
         """The camera a single view was taken from (:func:`meshreg.geometry.camera_of` all its points and normals),
         found once: what the refinement matches through, :func:`meshreg.api.view_score` judges through and the
-        report names (they found it each on their own before, and on 1 of 24 dev depth views disagreed)."""
+        report names (they found it each on their own before, and on 1 of 24 dev depth views disagreed); the pinhole
+        camera at :attr:`eye` where that was given (:func:`meshreg.geometry.camera_at`)."""
+        if self.eye is not None:
+            return geometry.camera_at(self.eye, self.points)
         return geometry.camera_of(self.normals, self.points)
 
     @property
@@ -179,11 +184,15 @@ def prepare_target(
     remove_floor: bool = True,
     remove_outliers: bool = True,
     rng: np.random.Generator | None = None,
+    camera_eye=None,
 ) -> Target:
     """Canonical frame, floor and stray-point removal, downsampling, normals and borders.
 
     Point clouds larger than ``max_clean_points`` are first thinned to a random subset of that
-    size (the surface stays far denser than the ``max_points`` the fit uses).
+    size (the surface stays far denser than the ``max_points`` the fit uses). ``camera_eye``: (3,) where the
+    depth camera of a single view stood, in the scan's units and frame (:func:`camera_eye_of`); estimated normals
+    are then turned toward it one by one (every point a camera sees faces it), and the scan's own are checked against
+    it (refused where under ``EYE_FACING`` of them face it).
     """
     rng = np.random.default_rng(0) if rng is None else rng
     removed = {}
@@ -228,15 +237,67 @@ def prepare_target(
         apart = apart[idx]
     if scan.is_mesh and MESH_NORMALS == "pca" and normals is not None:  # the surface's normals at the scale of the points kept
         normals = geometry.oriented_pca_normals(pts, normals)
-    if normals is None or not np.isfinite(normals).all() or (np.linalg.norm(normals, axis=1) < 0.5).mean() > 0.01:
+    estimated = normals is None or not np.isfinite(normals).all() or (np.linalg.norm(normals, axis=1) < 0.5).mean() > 0.01
+    if estimated:
         normals = geometry.estimate_normals(pts)
-    flipped = geometry.normals_inward(pts, normals)  # a mesh wound the other way, a scanner's inward normals
+    eye = None if camera_eye is None else camera_eye_of(camera_eye, frame, pts)
+    if eye is not None and estimated:  # every point the camera saw faces it
+        normals = np.where((np.einsum("nd,nd->n", normals, eye - pts) > 0)[:, None], normals, -normals)
+    flipped = (eye is None or not estimated) and geometry.normals_inward(pts, normals)  # a mesh wound the other way, a scanner's inward normals
     if flipped:
         normals = -normals
+    if eye is not None and not estimated:
+        toward = float(np.mean(np.einsum("nd,nd->n", normals, eye - pts) > 0))
+        if toward < EYE_FACING:
+            raise MeshregError(f"only {100 * toward:.0f}% of the scan's normals face the camera eye (a depth camera's view: nearly all): "
+                               "is the eye in the scan's units and frame?")
     if border is None:
         border = geometry.border_points(pts, normals)
     return Target(points=pts, normals=normals, border=border, frame=frame, removed=removed, n_raw=n_raw, kept_raw=kept_raw,
-                  outward=_outward(pts, normals, border), normals_flipped=flipped, apart=apart if apart.any() else None)
+                  outward=_outward(pts, normals, border), normals_flipped=flipped, apart=apart if apart.any() else None, eye=eye)
+
+
+EYE_CLEARANCE_M = 0.1  # a given camera eye nearer than this to the scan's points is refused (a depth sensor sees from >= ~0.2 m)
+EYE_FACING = 0.7  # ... and one that fewer than this share of the scan's own normals face (its depth views: 0.97-1.0)
+EYE_SEEN = 0.65  # ... or from which fewer than this share of the points are front-most (seen_from_eye; measured below)
+
+
+def camera_eye_of(camera_eye, frame: Frame, points: np.ndarray) -> np.ndarray:
+    """(3,) canonical metres: a single view's camera eye given in the scan's units and frame (three finite numbers),
+    checked against the canonical points (N, 3) it saw: at least ``EYE_CLEARANCE_M`` from all of them."""
+    try:
+        eye = np.asarray(camera_eye, np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        eye = None
+    if eye is None or eye.shape != (3,) or not np.isfinite(eye).all():
+        raise MeshregError(f"the camera eye must be three finite numbers x, y, z; got {camera_eye!r}")
+    eye = frame.to_canonical(eye)
+    near = float(np.min(np.linalg.norm(points - eye, axis=1)))
+    if near < EYE_CLEARANCE_M:
+        raise MeshregError(f"the camera eye lies {100 * near:.0f} cm from the scan's points (at least {100 * EYE_CLEARANCE_M:.0f} cm "
+                           "expected): is it in the scan's units and frame?")
+    seen = seen_from_eye(points, eye)
+    if seen < EYE_SEEN:
+        raise MeshregError(f"{100 * (1 - seen):.0f}% of the scan's points lie behind others or behind the camera eye: "
+                           "a camera there did not take this scan (one depth view)")
+    return eye
+
+
+def seen_from_eye(points: np.ndarray, eye: np.ndarray) -> float:
+    """The share of points (N, 3) a pinhole camera at ``eye`` (3,) looking at their centroid has within 80 degrees of
+    its axis and front-most in their image cells (:func:`meshreg.geometry.front_most`; cells 3 point spacings wide
+    at the points' mean depth): all but grazing ones on a view that camera took, about half on a full scan."""
+    camera = geometry.camera_at(eye, points)
+    ray = points - eye
+    depth = -(ray @ camera.view)
+    ahead = depth > np.cos(np.radians(80.0)) * np.linalg.norm(ray, axis=1)
+    if ahead.sum() < 10:
+        return 0.0
+    sample = points[:: max(1, len(points) // 5000)]
+    spacing = float(np.median(cKDTree(sample).query(sample, k=2)[0][:, 1])) * np.sqrt(len(sample) / len(points))
+    image = np.stack([ray[ahead] @ camera.right, ray[ahead] @ camera.up], axis=1) / depth[ahead, None] * depth[ahead].mean()
+    front = geometry.front_most(image, -depth[ahead], 3.0 * max(spacing, 1e-6))
+    return float(front.sum() / len(points))
 
 
 def _voxel_for(pts: np.ndarray, count: int) -> float:

@@ -71,7 +71,7 @@ def body_case(seed: int, opts: SynthOptions, name: str | None = None) -> SynthCa
     rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
     offset = rng.uniform(-1, 1, 3) * opts.offset_m
     verts = verts @ rot.T + offset
-    pts, nrm, f_out = _scan_geometry(verts, faces, opts, rng)
+    pts, nrm, f_out, eye = _scan_geometry(verts, faces, opts, rng)
     if opts.floor:
         pts, nrm = _add_floor(pts, nrm, verts, rng)
     if opts.stray:
@@ -92,13 +92,16 @@ def body_case(seed: int, opts: SynthOptions, name: str | None = None) -> SynthCa
         "yaw_deg": float(yaw),
         "offset": offset.tolist(),
         "units": opts.units,
+        **({} if eye is None else {"camera_eye": (eye * scale).tolist()}),  # a depth camera's, in the scan's units and frame
         **{k: v for k, v in dataclasses.asdict(opts).items() if k not in ("units", "yaw_deg", "offset_m")},
     }
     return SynthCase(name or f"body_{seed}", scan, verts * scale, meta, landmarks, faces)
 
 
 def _scan_geometry(verts, faces, opts: SynthOptions, rng):
+    """(points (N, 3), normals (N, 3) or None, faces (F, 3) or None, a depth camera's eye (3,) or None), metres."""
     noise = opts.noise_mm / 1000.0
+    eye = None
     if opts.kind == "mesh":
         import fast_simplification
         import trimesh
@@ -108,7 +111,7 @@ def _scan_geometry(verts, faces, opts: SynthOptions, rng):
         for _ in range(opts.mesh_detail):
             v, f = trimesh.remesh.subdivide(v, f)
         v = v + rng.normal(size=v.shape) * noise / np.sqrt(3)
-        return np.asarray(v, np.float64), None, np.asarray(f, np.int64)
+        return np.asarray(v, np.float64), None, np.asarray(f, np.int64), None
     n = opts.n_points if opts.kind == "points" else opts.n_points * 3
     pts, fid, _ = geometry.sample_surface(verts, faces, n, rng)
     nrm = geometry.face_normals(verts, faces)[fid]
@@ -117,6 +120,7 @@ def _scan_geometry(verts, faces, opts: SynthOptions, rng):
             azimuth = rng.uniform(-180, 180)
             if opts.camera_m > 0:  # at the height of the body's centre (a tripod at ~1 m), facing it
                 keep = visible_from_point(pts, nrm, verts.mean(axis=0), azimuth, opts.camera_m)
+                eye = eye_at(verts.mean(axis=0), azimuth, opts.camera_m)
             else:
                 keep = visible_from(pts, nrm, azimuth)
         else:  # a booth scanner: cameras around the body, none seeing at grazing angles, so the soles, the
@@ -131,7 +135,7 @@ def _scan_geometry(verts, faces, opts: SynthOptions, rng):
             sel = rng.choice(len(pts), opts.n_points, replace=False)
             pts, nrm = pts[sel], nrm[sel]
     pts = pts + rng.normal(size=pts.shape) * noise / np.sqrt(3)
-    return pts, nrm, None
+    return pts, nrm, None, eye
 
 
 def visible_from(points, normals, azimuth_deg: float, pixel: float = 0.008, min_cos: float = 0.05) -> np.ndarray:
@@ -154,9 +158,15 @@ def visible_from_point(points, normals, centre, azimuth_deg: float, distance: fl
     facing the camera (cosine with their ray above ``min_cos``)."""
     a = np.deg2rad(azimuth_deg)
     back = np.array([np.cos(a), np.sin(a), 0.0])  # from the centre toward the camera
-    eye = np.asarray(centre, np.float64) + distance * back
+    eye = eye_at(centre, azimuth_deg, distance)
     right, up = np.array([-np.sin(a), np.cos(a), 0.0]), np.array([0.0, 0.0, 1.0])
     return geometry.visible_from(points, normals, back, right, up, pixel, min_cos, eye=eye, focal=distance)
+
+
+def eye_at(centre, azimuth_deg: float, distance: float) -> np.ndarray:
+    """(3,) the eye of :func:`visible_from_point`'s camera: ``distance`` from ``centre`` (3,) horizontally along ``azimuth``."""
+    a = np.deg2rad(azimuth_deg)
+    return np.asarray(centre, np.float64) + distance * np.array([np.cos(a), np.sin(a), 0.0])
 
 
 def _add_floor(pts, nrm, verts, rng, density=20000):

@@ -712,7 +712,7 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
     from meshreg.api import _nicp_pipeline, camera_report, fit_score, relative_score, run_nicp, view_score
 
     sided = one_sidedness(target.normals)
-    partial = sided > PARTIAL_SIDEDNESS
+    partial = sided > PARTIAL_SIDEDNESS or target.eye is not None  # a depth camera's view, its eye given
     # bodies are compared by what explains the scan; on a single view only by the part its camera sees
     # (measured on 18 dev views: mean 31.9 -> 27.8 mm); the thresholds below stay on fit_score's scale
     if partial:
@@ -848,7 +848,7 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
     info["anny_max_joint_deg"] = round(bent, 1)
     info["scan_one_sidedness"] = round(sided, 3)
     if partial:
-        info["camera"] = camera_report(target.points, target.camera)
+        info["camera"] = camera_report(target)
     # NICP alone from the rest template: competitive near the rest pose (no limb twist to find)
     # and a last resort when the learned start looks wrong
     mild = bent < MILD_POSE_DEG and (partial or score > MILD_FALLBACK_SCORE)
