@@ -173,6 +173,27 @@ def test_cli_bad_input(synth_case, tmp_path, args):
     assert scan.read_bytes() == before
 
 
+def test_cli_register_a_depth_view_through_its_given_camera_eye(anny, tmp_path):
+    """A depth sensor's view without normals, in millimetres (``meshreg synth --kind partial --camera-m 2``, whose
+    meta.json names the camera's eye): ``register --camera-eye`` turns its normals toward the eye and judges the view
+    through it, as the report says; the eye given among the points is refused in one line, nothing written."""
+    r = _run("synth", str(tmp_path / "dv"), "--kind", "partial", "--camera-m", "2", "--no-normals", "--units", "mm", "--seed", "12003")
+    assert r.returncode == 0, r.stderr
+    meta = json.loads((tmp_path / "dv" / "meta.json").read_text())
+    eye = ",".join(f"{v:.1f}" for v in meta["camera_eye"])
+    out, rep = tmp_path / "fit.ply", tmp_path / "r.json"
+    r = _run("register", str(tmp_path / "dv" / "scan.ply"), "-o", str(out), "--report", str(rep), "--camera-eye=" + eye, "-q")
+    assert r.returncode == 0, r.stderr
+    camera = json.loads(rep.read_text())["prealign"]["camera"]
+    assert camera["kind"] == "pinhole" and camera["given"] and 1.5 < camera["eye_distance_m"] < 2.0, camera
+    v2v = np.linalg.norm(np.asarray(trimesh.load(out, process=False).vertices) - np.load(tmp_path / "dv" / "gt.npy"), axis=1).mean()
+    assert v2v < 30.0, v2v  # millimetres
+    point = ",".join(f"{v:.1f}" for v in trimesh.load(tmp_path / "dv" / "scan.ply", process=False).vertices[0])
+    r = _run("register", str(tmp_path / "dv" / "scan.ply"), "-o", str(tmp_path / "o.ply"), "--camera-eye=" + point, "-q")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "camera eye" in r.stderr, r.stderr
+    assert not (tmp_path / "o.ply").exists()
+
+
 def test_hand_template_registers_an_open_hand(anny):
     """The anny-hand template: one connected piece of Anny's mesh; NICP fits an open hand in any facing."""
     import importlib.util
