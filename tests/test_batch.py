@@ -55,11 +55,33 @@ def test_batch_registers_records_failures_and_resumes(anny, tmp_path):
     assert summary["skipped_done"] == 2 and summary["attempted_now"] == 1 and len(summary["rows"]) == 3
 
 
+def test_batch_with_a_fixed_cameras_eye(anny, tmp_path):
+    """``--camera-eye``: one depth camera's eye for every scan of the folder (its frames); a scan it did not take (a
+    full scan) is recorded as failed with its one-line reason, the view is registered."""
+    from meshreg.scan import save_scan
+    from meshreg.synth import SynthOptions, body_case
+
+    scans = tmp_path / "scans"
+    view = body_case(61, SynthOptions(kind="partial", n_points=15_000, camera_m=2.0))
+    save_scan(scans / "frame0.ply", view.scan.points)
+    save_scan(scans / "whole.ply", body_case(60, SynthOptions(kind="points", n_points=15_000)).scan.points)
+    eye = ",".join(f"{v:.4f}" for v in view.meta["camera_eye"])
+    out = tmp_path / "out"
+    r = _cli("batch", str(scans), str(out), "--method", "nicp", "--workers", "1", "--camera-eye=" + eye, "-q")
+    assert r.returncode == 0, r.stderr
+    rows = {r["scan"]: r for r in csv.DictReader(open(out / "summary.csv"))}
+    assert rows["frame0.ply"]["status"] == "ok", rows["frame0.ply"]
+    assert (out / "frame0.ply").exists() and json.loads((out / "frame0.json").read_text())["method"] == "nicp"
+    assert rows["whole.ply"]["status"] == "failed" and "did not take this scan" in rows["whole.ply"]["error"], rows["whole.ply"]
+    assert not (out / "whole.ply").exists()
+
+
 @pytest.mark.parametrize("make, extra, message", [
     (lambda d: None, [], "not a folder"),
     (lambda d: d.mkdir(), [], "no scan files"),
     (lambda d: (d.mkdir(), (d / "a.ply").write_text("x")), ["--workers", "0"], "at least 1"),
     (lambda d: (d.mkdir(), (d / "a.ply").write_text("x")), ["--template", "teapot.obj"], "template"),
+    (lambda d: (d.mkdir(), (d / "a.ply").write_text("x")), ["--camera-eye", "1,2"], "three numbers"),
 ])
 def test_batch_refusals(tmp_path, make, extra, message):
     d = tmp_path / "in"

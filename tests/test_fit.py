@@ -510,6 +510,9 @@ def test_cli_fit_and_repose(anny, tmp_path):
     reg = tmp_path / "reg.ply"
     save_scan(reg, truth.vertices(canonical=True) * 1000.0, faces=body.faces())
     before = reg.read_bytes()
+    r = _cli("fit", str(reg), "-o", str(tmp_path / "p.json"), "--camera-eye", "0,-2000,900", "-q")  # a camera eye is a raw scan's
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "camera eye" in r.stderr, r.stderr
+    assert not (tmp_path / "p.json").exists()
     r = _cli("fit", str(reg), "-o", str(tmp_path / "p.json"), "--mesh", str(tmp_path / "fit.ply"), "-q")
     assert r.returncode == 0, r.stderr
     assert reg.read_bytes() == before

@@ -152,7 +152,8 @@ def test_a_given_camera_eye_orients_normals_and_is_the_views_camera(rng, dtype):
     """``camera_eye`` (the scan's units and frame): an ellipsoid's view from a pinhole camera 1.5 m away, in millimetres
     with its up axis along y, without normals, gets every estimated normal facing the eye (the truth's sign) and
     the eye, in canonical metres, as its camera; with its own normals the eye only checks them. An eye among the points,
-    one the scan's normals face away from, or not three finite numbers is refused in one line."""
+    one the scan's normals face away from, one behind a view without normals, one that sees a whole scan's far side, or
+    not three finite numbers is refused in one line."""
     from scipy.spatial import cKDTree
 
     from meshreg.errors import MeshregError
@@ -178,6 +179,9 @@ def test_a_given_camera_eye_orients_normals_and_is_the_views_camera(rng, dtype):
                      ([np.nan, 0, 0], "three finite"), ("x", "three finite")):
         with pytest.raises(MeshregError, match=why):
             prepare.prepare_target(with_normals, frame, remove_floor=False, camera_eye=bad)
+    mirrored = 2 * pts.astype(np.float64).mean(0) - eye  # behind the view: its surface curves toward that eye
+    with pytest.raises(MeshregError, match="curves toward it"):
+        prepare.prepare_target(Scan(points=pts), frame, remove_floor=False, camera_eye=mirrored)
     whole = Scan(points=(1000 * y_up(p)).astype(dtype))  # all round: half of it hidden from the eye
     with pytest.raises(MeshregError, match="behind others"):
         prepare.prepare_target(whole, frame, remove_floor=False, camera_eye=eye)

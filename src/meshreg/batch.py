@@ -37,7 +37,7 @@ def outputs_for(scan: Path, out_dir: Path) -> tuple[Path, Path]:
 class Worker:
     """Registers scans one at a time; the template and model are loaded once, in the constructor."""
 
-    def __init__(self, method, template, units, up, max_seconds, threads: int = 1, html: bool = False):
+    def __init__(self, method, template, units, up, max_seconds, threads: int = 1, html: bool = False, camera_eye=None):
         import torch
 
         torch.set_num_threads(threads)
@@ -49,7 +49,7 @@ class Worker:
 
             load_model()
         self.args = (method, units, up, max_seconds)
-        self.html = html
+        self.html, self.camera_eye = html, camera_eye
 
     def register(self, scan: str, out_mesh: str, out_report: str) -> dict:
         from meshreg.api import register
@@ -58,7 +58,8 @@ class Worker:
         method, units, up, max_seconds = self.args
         t = time.perf_counter()
         try:
-            reg = register(scan, template=self.template, method=method, units=units, up=up, max_seconds=max_seconds)
+            reg = register(scan, template=self.template, method=method, units=units, up=up, max_seconds=max_seconds,
+                           camera_eye=self.camera_eye)
             html = str(Path(out_mesh).with_suffix(".html")) if self.html else None
             write_registration(reg, out_mesh, out_report, forbid=(scan,), html=html, scan=scan)
             q = reg.info.get("fit_quality", {})
@@ -76,8 +77,9 @@ class Worker:
 
 
 def run_batch(in_dir, out_dir, method=None, template="anny", workers: int = 2, address: str | None = None,
-              units="auto", up="auto", max_seconds=None, progress: bool = True, html: bool = False) -> dict:
-    """Register every scan of ``in_dir`` into ``out_dir`` on Ray; returns the summary dict."""
+              units="auto", up="auto", max_seconds=None, progress: bool = True, html: bool = False, camera_eye=None) -> dict:
+    """Register every scan of ``in_dir`` into ``out_dir`` on Ray; returns the summary dict. ``camera_eye``: (3,) a fixed
+    depth camera's eye, the same for every scan (its frames), in their units and frame (``register``'s)."""
     import ray
 
     scans = find_scans(in_dir)
@@ -97,7 +99,7 @@ def run_batch(in_dir, out_dir, method=None, template="anny", workers: int = 2, a
                      logging_level="ERROR", log_to_driver=False)
         try:
             actor = ray.remote(num_cpus=1)(Worker)
-            pool = [actor.remote(method, template, units, up, max_seconds, 1, html) for _ in range(min(workers, len(todo)))]
+            pool = [actor.remote(method, template, units, up, max_seconds, 1, html, camera_eye) for _ in range(min(workers, len(todo)))]
             pending, queue = {}, list(todo)
             bar = _bar(len(todo), progress)
             for w in pool:  # one scan per worker in flight; the next goes to whoever finishes

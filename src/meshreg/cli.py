@@ -60,6 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--up", default="auto", choices=UP_CHOICES, help="as for register")
     bt.add_argument("--max-seconds", type=float, default=None, help="per scan: a slower scan is recorded as failed")
     bt.add_argument("--html", action="store_true", help="also an offline 3D report NAME.html per scan")
+    bt.add_argument("--camera-eye", metavar="X,Y,Z", help="a fixed depth camera's eye, the same for every scan (its frames), as "
+                    "for register; a scan it did not take is recorded as failed")
     bt.add_argument("-q", "--quiet", action="store_true")
 
     f = sub.add_parser("fit", help="fit Anny's pose and phenotype to a registration or a scan")
@@ -71,6 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--png", help="picture of the fitted body coloured by its distance to the input")
     f.add_argument("--units", default="auto", choices=("auto",) + UNITS, help=UNITS_HELP)
     f.add_argument("--up", default="auto", choices=UP_CHOICES, help="as for register (a registration in Anny's topology: auto is z)")
+    f.add_argument("--camera-eye", metavar="X,Y,Z", help="a raw scan that is a depth camera's view: where the camera stood, as for register")
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--max-seconds", type=float, default=None, help="stop cleanly (exit 2, nothing written) after this wall time")
     f.add_argument("-q", "--quiet", action="store_true")
@@ -395,9 +398,10 @@ def cmd_batch(args) -> int:
     if args.template not in ("anny", "anny-hand"):
         raise MeshregError("--template must be 'anny' or 'anny-hand' in a batch")
     Deadline(args.max_seconds)
+    eye = None if args.camera_eye is None else _three_numbers(args.camera_eye, "--camera-eye")
     s = run_batch(args.in_dir, args.out_dir, method=args.method, template=args.template, workers=args.workers,
                   address=args.address, units=args.units, up=args.up, max_seconds=args.max_seconds, progress=not args.quiet,
-                  html=args.html)
+                  html=args.html, camera_eye=eye)
     print(f"{s['scans']} scans: {s['attempted_now']} attempted now, {s['skipped_done']} already done, "
           f"{s['failed']} failed; {s['wall_seconds']:.1f} s; summary in {args.out_dir}/summary.csv")
     return 0
@@ -415,9 +419,10 @@ def cmd_fit(args) -> int:
         raise MeshregError(f"-o must be a .json file; got '{args.out}'")
     _mesh_out(args.mesh)
     Deadline(args.max_seconds)
+    eye = None if args.camera_eye is None else _three_numbers(args.camera_eye, "--camera-eye")
     t0 = time.perf_counter()
     params = fit(args.source, offsets=args.offsets, units=args.units, up=args.up, method=args.method, seed=args.seed,
-                 max_seconds=args.max_seconds, progress=not args.quiet)
+                 max_seconds=args.max_seconds, progress=not args.quiet, camera_eye=eye)
     verts = params.vertices()
     with all_or_nothing():  # the parameters, mesh and picture together, or none of them
         if args.mesh:

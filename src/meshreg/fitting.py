@@ -9,7 +9,7 @@ import time
 import numpy as np
 
 from meshreg.anny_params import AnnyParams
-from meshreg.errors import Deadline
+from meshreg.errors import Deadline, MeshregError
 from meshreg.scan import Scan, load_scan
 
 
@@ -25,11 +25,12 @@ def is_anny_registration(scan: Scan) -> bool:
 
 
 def fit(source: Scan | str, offsets: bool = False, units: str = "auto", up: str = "auto", method: str | None = None,
-        options=None, seed: int = 0, max_seconds: float | None = None, progress: bool = False) -> AnnyParams:
+        options=None, seed: int = 0, max_seconds: float | None = None, progress: bool = False, camera_eye=None) -> AnnyParams:
     """Fit Anny's pose and phenotype (and ``offsets``: Anny+D) to a registration or a raw scan.
 
     source: a mesh in Anny's topology (dense correspondences: fitted directly) or any scan
-    (registered first with ``method``, default hybrid, then refined on the scan's surface).
+    (registered first with ``method``, default hybrid, then refined on the scan's surface; ``camera_eye``: a depth
+    camera's view's eye, as for :func:`meshreg.api.register`).
     Returns :class:`AnnyParams` in the input's units and frame; ``info`` has the timings, the
     fit's distances and Anny's measurements of the fitted body.
     """
@@ -44,12 +45,14 @@ def fit(source: Scan | str, offsets: bool = False, units: str = "auto", up: str 
     scan = source if isinstance(source, Scan) else load_scan(source)
     timings = {"load": time.perf_counter() - t0}
     if is_anny_registration(scan):
+        if camera_eye is not None:
+            raise MeshregError("a camera eye is for a raw scan (a depth camera's view); this is a registration in Anny's topology")
         frame = prepare.make_frame(scan, units, up)
         target = frame.to_canonical(scan.points)
         weights, kind, scan_target, reg = np.ones(len(target)), "registration", None, None
     else:
         t = time.perf_counter()
-        reg, scan_target, frame = _register(scan, "anny", method, None, units, up, None, progress, seed, deadline)
+        reg, scan_target, frame = _register(scan, "anny", method, None, units, up, None, progress, seed, deadline, camera_eye)
         target = frame.to_canonical(reg.vertices)
         weights = 0.2 + 0.8 * np.clip(reg.confidence, 0, 1)  # unseen parts of a partial scan count less
         kind = "scan"

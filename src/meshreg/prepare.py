@@ -191,8 +191,8 @@ def prepare_target(
     Point clouds larger than ``max_clean_points`` are first thinned to a random subset of that
     size (the surface stays far denser than the ``max_points`` the fit uses). ``camera_eye``: (3,) where the
     depth camera of a single view stood, in the scan's units and frame (:func:`camera_eye_of`); estimated normals
-    are then turned toward it one by one (every point a camera sees faces it), and the scan's own are checked against
-    it (refused where under ``EYE_FACING`` of them face it).
+    are then turned toward it one by one (every point a camera sees faces it; refused where the surface then curves
+    toward it, ``EYE_CONVEX``), and the scan's own are checked against it (refused where under ``EYE_FACING`` face it).
     """
     rng = np.random.default_rng(0) if rng is None else rng
     removed = {}
@@ -243,6 +243,10 @@ def prepare_target(
     eye = None if camera_eye is None else camera_eye_of(camera_eye, frame, pts)
     if eye is not None and estimated:  # every point the camera saw faces it
         normals = np.where((np.einsum("nd,nd->n", normals, eye - pts) > 0)[:, None], normals, -normals)
+        convex = geometry.convex_share(pts, normals)
+        if convex < EYE_CONVEX:
+            raise MeshregError(f"seen from the camera eye the scan's surface curves toward it ({100 * convex:.0f}% curves away; a "
+                               "body seen by a camera: over half): is the eye on the scan's other side?")
     flipped = (eye is None or not estimated) and geometry.normals_inward(pts, normals)  # a mesh wound the other way, a scanner's inward normals
     if flipped:
         normals = -normals
@@ -259,7 +263,10 @@ def prepare_target(
 
 EYE_CLEARANCE_M = 0.1  # a given camera eye nearer than this to the scan's points is refused (a depth sensor sees from >= ~0.2 m)
 EYE_FACING = 0.7  # ... and one that fewer than this share of the scan's own normals face (its depth views: 0.97-1.0)
-EYE_SEEN = 0.65  # ... or from which fewer than this share of the points are front-most (seen_from_eye; measured below)
+EYE_CONVEX = 0.4  # ... or, the scan without normals, one its surface curves toward (convex share of normals turned to it). Measured
+# without normals on 36 body depth views: from the true eye 0.53-0.84, from the eye mirrored through the points 0.18-0.47 (33 under 0.4)
+EYE_SEEN = 0.55  # ... or from which fewer than this share of the points are front-most (seen_from_eye). Measured on
+# prepared body scans: 36 depth views from their true eye 0.67-0.92; 20 full scans from an eye 2 m away 0.33-0.44
 
 
 def camera_eye_of(camera_eye, frame: Frame, points: np.ndarray) -> np.ndarray:
