@@ -22,6 +22,7 @@ import numpy as np
 
 from case_set import case_list, warm_up
 from meshreg import api, geometry, metrics, prepare, synth
+from meshreg.template import ANNY_SIZE
 from meshreg.prepare import UNIT_SCALE
 from meshreg.synth import body_case
 
@@ -48,7 +49,7 @@ def check_rows() -> list:
     for which, n in (("depth", 24), ("depth_fresh", 12), ("full", 12), ("stances", 8)):
         for name, opts, seed in case_list(which)[:n]:
             case = body_case(seed, opts, name)
-            _, frame, target, _ = api._scan_and_target(case.scan, "auto", "z", api.ANNY_SIZE, 0)
+            _, frame, target, _ = api._scan_and_target(case.scan, "auto", "z", ANNY_SIZE, 0)
             row = {"set": which, "case": name, "seed": seed}
             if "camera_eye" in case.meta:
                 eye = frame.to_canonical(np.asarray(case.meta["camera_eye"], float))

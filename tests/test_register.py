@@ -61,7 +61,7 @@ def test_output_in_scan_units_and_frame(units):
 
 def test_up_candidates_doubt_only_a_body_lying_along_x_or_y():
     """A standing body read z-up raises no doubt (any pose, facing or view); the same body in a
-    y-up file read z-up makes y (both signs) a candidate."""
+    y-up file read z-up makes y (both signs) a candidate; a floor names the signed axis it lies under."""
     from meshreg import cli, prepare
     from meshreg.prepare import up_candidates, up_rotation
     from meshreg.synth import SynthOptions, body_case
@@ -73,6 +73,11 @@ def test_up_candidates_doubt_only_a_body_lying_along_x_or_y():
         assert up_candidates(pts) == [], seed
         assert {"y", "-y"} <= set(up_candidates(pts @ up_rotation("y"))), seed  # the same body, y up
         assert {"x", "-x"} <= set(up_candidates(pts @ up_rotation("x"))), seed  # and x up
+    floored = body_case(43, SynthOptions(kind="points", floor=True, yaw_deg=None, n_points=5000)).scan.points
+    assert prepare.floor_under(floored, "z").mean() > 0.3
+    assert not any(prepare.floor_under(floored, a).any() for a in ("x", "-x", "y", "-y"))  # it lies under z alone
+    camera = floored @ up_rotation("-y")  # a depth camera's own frame (y down) with the floor it sees: as long along x and z
+    assert "-y" in up_candidates(camera) and "y" not in up_candidates(camera)
 
 
 def test_up_auto_registers_a_y_up_body(anny):

@@ -181,7 +181,10 @@ def _resolve_up(scan, frame, target, tmpl, units, seed, deadline, timings, progr
 
     def score(up):
         deadline.check("testing the up axis")
-        return round(1000 * hybrid.start_score(model, target.main_points @ prepare.up_rotation(up).T, tmpl), 1)
+        pts = target.main_points
+        if up != "z":  # a floor under the body read this way goes, as the target's z floor went
+            pts = pts[~prepare.floor_under(pts, up)]
+        return round(1000 * hybrid.start_score(model, pts @ prepare.up_rotation(up).T, tmpl), 1)
 
     axes = ["z"] + cands
     scores = dict(zip(axes, parallel.map_tasks(score, axes)))  # independent: both cores (meshreg.parallel)

@@ -132,10 +132,20 @@ def up_candidates(points: np.ndarray, ratio: float = UP_RATIO) -> list[str]:
     percentile extents). A standing body is longest along its up axis: on 200 synthetic bodies (rest
     to the widest poses, any facing, full and single-view scans) z-up, 3 raise a doubt (the widest
     poses: the check costs time there, and z wins it); the same bodies in x- or y-up files, 399 of
-    400 do."""
+    400 do. Also each signed horizontal axis along which the points show a floor (:func:`floor_under`)."""
     lo, hi = np.percentile(np.asarray(points, np.float64), [1, 99], axis=0)
     ext = hi - lo
-    return [a for i, name in ((0, "x"), (1, "y")) if ext[i] > ratio * ext[2] for a in (name, "-" + name)]
+    out = [a for i, name in ((0, "x"), (1, "y")) if ext[i] > ratio * ext[2] for a in (name, "-" + name)]
+    return out + [a for a in ("x", "-x", "y", "-y") if a not in out and floor_under(points, a).any()]
+
+
+def floor_under(points: np.ndarray, up: str) -> np.ndarray:
+    """(N,) bool: the points (N, 3) on a floor under the body when read with ``up`` as the up axis (:func:`_floor_mask`).
+    A floor names the up axis where a body's extents do not: a depth camera's view in the camera's own frame (y down)
+    with the floor it sees is as long along x and z. On 94 prepared body scans without a floor (depth, full, stance and
+    single views) read along each of x, -x, y, -y: no floor found; with one, along the file's up axis alone (session 52)."""
+    pts = np.asarray(points, np.float64) @ up_rotation(up).T
+    return _floor_mask(pts, float(np.ptp(pts, axis=0).max()))
 
 
 def detect_units(points: np.ndarray, expected_size_m: float = 1.7) -> str:
