@@ -175,6 +175,8 @@ def test_a_given_camera_eye_orients_normals_and_is_the_views_camera(rng, dtype):
     with_normals = Scan(points=pts, normals=y_up(n[seen]).astype(dtype))
     kept = prepare.prepare_target(with_normals, frame, remove_floor=False, camera_eye=eye)
     assert np.array_equal(kept.eye, target.eye) and not kept.normals_flipped
+    inward = prepare.prepare_target(Scan(points=pts, normals=-with_normals.normals), frame, remove_floor=False, camera_eye=eye)
+    assert inward.normals_flipped and np.mean(np.einsum("nd,nd->n", inward.normals, inward.eye - inward.points) > 0) > 0.95
     for bad, why in ((eye * [-1, 1, -1], "face the camera eye"), (pts[0], "from the scan's points"), ([1.0, 2.0], "three finite"),
                      ([np.nan, 0, 0], "three finite"), ("x", "three finite")):
         with pytest.raises(MeshregError, match=why):
