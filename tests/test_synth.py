@@ -306,3 +306,32 @@ def test_a_dense_noisy_mesh_scan_gets_its_surfaces_normals(anny):
     # the side: out of the body on 91% (the truth's nearest vertex is itself on the wrong side for ~3%),
     # where the faces' are on 55%
     assert np.mean(angle(tg.normals) < 90.0) > 0.85 and np.mean(angle(faces_n[fid]) < 90.0) < 0.7
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_a_wall_behind_a_depth_view_goes_and_a_floor_names_the_up_axis(anny, dtype):
+    """A wall 1 m behind the body that a depth camera sees (2 x 2.2 m, 8,000 points) is removed whole and nothing of
+    the body with it (once it was taken for the body: 507 mm V2V); the floor it sees, in the camera's own frame
+    (y down), is removed with it and names -y, never y, as the up axis to try."""
+    from meshreg.prepare import floor_axes, make_frame, prepare_target, up_candidates, up_rotation
+    from meshreg.scan import Scan
+
+    case = synth.body_case(12000, synth.SynthOptions(kind="partial", n_points=20000, camera_m=2.0, noise_mm=3.0,
+                                                      normals=False, floor=True, yaw_deg=None))
+    rng = np.random.default_rng(0)
+    eye, centre = np.asarray(case.meta["camera_eye"]), case.gt.mean(0)
+    ahead = (centre - eye) * [1, 1, 0] / np.linalg.norm((centre - eye)[:2])
+    wall = centre + ahead + rng.uniform(-1, 1, (8000, 1)) * np.cross([0, 0, 1.0], ahead)
+    wall[:, 2] = case.gt[:, 2].min() + rng.uniform(0, 2.2, 8000)
+    camera = up_rotation("-y").T  # world z-up -> the camera's frame, y down
+    scan = Scan(points=(np.vstack([case.scan.points, wall]) @ camera.T).astype(dtype))
+    tg = prepare_target(scan, make_frame(scan, "m", "-y"))
+    assert tg.removed["floor"] > 5000 and tg.removed.get("walls", 0) >= 7900, tg.removed
+    assert np.abs((tg.points - centre - ahead) @ ahead).min() > 0.2  # no wall point is left
+    assert np.linalg.norm(tg.points - centre, axis=1).max() < 1.2  # nor floor
+    z_read = prepare_target(scan, make_frame(scan, "m", "z"))  # read z-up: floor and wall go as walls
+    assert z_read.walls is not None and sum(map(len, z_read.walls)) > 20000
+    assert floor_axes(z_read.points, z_read.walls) == ["-y"]
+    assert "-y" in up_candidates(z_read.points, walls=z_read.walls) and "y" not in up_candidates(z_read.points, walls=z_read.walls)
+    bare = synth.body_case(12001, synth.SynthOptions(kind="partial", n_points=20000, camera_m=2.0, noise_mm=3.0))
+    assert "walls" not in prepare_target(bare.scan, make_frame(bare.scan)).removed

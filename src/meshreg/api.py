@@ -165,8 +165,10 @@ def _resolve_up(scan, frame, target, tmpl, units, seed, deadline, timings, progr
     unless :func:`prepare.up_candidates` doubts it; then z and each candidate are scored (LVD's first
     view explained by Anny, ~2 s each) and, if the best scores below ``UP_SWITCH`` times z's, the
     target is prepared again in its frame. Measured: 6 x- and y-up files found (the true axis 0.08-0.56
-    times z's score); a z-up single view of the widest pose, doubted, scored 0.67 (z: 177 mm, y: 459)."""
-    cands = prepare.up_candidates(target.points)
+    times z's score); a z-up single view of the widest pose, doubted, scored 0.67 (z: 177 mm, y: 459). Where a floor
+    lies under the body along one horizontal axis alone (:func:`prepare.floor_axes`), that axis takes z's place as the
+    one a candidate must clearly beat (a depth camera's own frame with its floor: -y scored 0.56 times z)."""
+    cands = prepare.up_candidates(target.points, walls=target.walls)
     if not cands:
         return frame, target, None
     from meshreg.methods import hybrid
@@ -188,9 +190,11 @@ def _resolve_up(scan, frame, target, tmpl, units, seed, deadline, timings, progr
 
     axes = ["z"] + cands
     scores = dict(zip(axes, parallel.map_tasks(score, axes)))  # independent: both cores (meshreg.parallel)
+    floors = prepare.floor_axes(target.points, target.walls)
+    base = floors[0] if len(floors) == 1 else "z"  # a floor under the body along one axis makes it the one to beat
     best = min(scores, key=scores.get)
-    if scores[best] > UP_SWITCH * scores["z"]:  # not clearly better: a wide pose seen once explains badly either way
-        best = "z"
+    if scores[best] > UP_SWITCH * scores[base]:  # not clearly better: a wide pose seen once explains badly either way
+        best = base
     if best != "z":
         frame = prepare.make_frame(scan, units, best, expected_size_m=tmpl.size)
         target = prepare.prepare_target(scan, frame, remove_floor=True, rng=np.random.default_rng(seed), camera_eye=camera_eye)

@@ -56,7 +56,9 @@ class Target:
     (a mesh's from its faces' winding, or a point cloud's own) pointed inward and were turned round;
     apart: (N,) bool, the points of the small clusters kept apart from the main surface (:func:`_stray_mask`),
     None where there are none; eye: (3,) the depth camera's eye where the caller gave it (``camera_eye``, canonical
-    metres), None where it is found from the scan (:attr:`camera`).
+    metres), None where it is found from the scan (:attr:`camera`); walls: [(M, 3)] the points removed as walls or floor
+    seen behind or under the body, one array per plane (:func:`_wall_mask`), None where there are none
+    (:func:`up_candidates` reads them).
     """
 
     points: np.ndarray
@@ -70,6 +72,7 @@ class Target:
     normals_flipped: bool = False
     apart: np.ndarray | None = None
     eye: np.ndarray | None = None
+    walls: list | None = None
 
     @functools.cached_property
     def camera(self) -> geometry.Camera:
@@ -126,17 +129,29 @@ def up_rotation(up: str) -> np.ndarray:
     return table[up]
 
 
-def up_candidates(points: np.ndarray, ratio: float = UP_RATIO) -> list[str]:
+def up_candidates(points: np.ndarray, ratio: float = UP_RATIO, walls: list | None = None) -> list[str]:
     """Up axes worth testing besides z for a cleaned body scan (N, 3) read z-up: both signs of each
     horizontal axis along which it is at least ``ratio`` times as long as along z (1st-99th
     percentile extents). A standing body is longest along its up axis: on 200 synthetic bodies (rest
     to the widest poses, any facing, full and single-view scans) z-up, 3 raise a doubt (the widest
     poses: the check costs time there, and z wins it); the same bodies in x- or y-up files, 399 of
-    400 do. Also each signed horizontal axis along which the points show a floor (:func:`floor_under`)."""
+    400 do. Also each signed horizontal axis along which the points, with one of the ``walls`` [(M, 3)] the cleaning removed
+    (:attr:`Target.walls`), show a floor (:func:`floor_under`), and not the opposite of one (the floor above the head)."""
     lo, hi = np.percentile(np.asarray(points, np.float64), [1, 99], axis=0)
     ext = hi - lo
     out = [a for i, name in ((0, "x"), (1, "y")) if ext[i] > ratio * ext[2] for a in (name, "-" + name)]
-    return out + [a for a in ("x", "-x", "y", "-y") if a not in out and floor_under(points, a).any()]
+    floors = floor_axes(points, walls)
+    upside_down = {a[1:] if a.startswith("-") else "-" + a for a in floors}  # a body stands on its floor, not under it
+    kept = [a for a in out if a not in upside_down]
+    return kept + [a for a in floors if a not in kept]
+
+
+def floor_axes(points: np.ndarray, walls: list | None = None) -> list[str]:
+    """The signed horizontal axes (of x, -x, y, -y) along which the points (N, 3), alone or with one of the planes the
+    cleaning removed (``walls``, [(M, 3)]; a floor beside a wall looks no wider than what stands on it), show a floor
+    under the body (:func:`floor_under`)."""
+    pools = [points] + [np.vstack([points, w]) for w in (walls or [])]
+    return [a for a in ("x", "-x", "y", "-y") if any(floor_under(p, a).any() for p in pools)]
 
 
 def floor_under(points: np.ndarray, up: str) -> np.ndarray:
@@ -220,11 +235,21 @@ def prepare_target(
         border = None
     keep = np.ones(len(pts), dtype=bool)
     apart = np.zeros(len(pts), dtype=bool)
+    wall_points = None
     size = float(np.ptp(pts, axis=0).max())
     if remove_floor:
         floor = _floor_mask(pts, size)
+        planes = _wall_mask(pts, keep & ~floor)
+        walls = planes > 0
+        if walls.any() and not floor.any():  # a wall beside the floor hid it (it looked no wider than what stands on it)
+            rest = np.flatnonzero(~walls)
+            floor[rest[_floor_mask(pts[rest], size)]] = True
         removed["floor"] = int(floor.sum())
         keep &= ~floor
+        if walls.any():
+            removed["walls"] = int(walls.sum())
+            keep &= ~walls
+            wall_points = [pts[planes == i] for i in range(1, planes.max() + 1)]
     if remove_outliers:
         stray, apart = _stray_mask(pts, keep, size)
         removed["stray"] = int(stray.sum())
@@ -268,7 +293,8 @@ def prepare_target(
     if border is None:
         border = geometry.border_points(pts, normals)
     return Target(points=pts, normals=normals, border=border, frame=frame, removed=removed, n_raw=n_raw, kept_raw=kept_raw,
-                  outward=_outward(pts, normals, border), normals_flipped=flipped, apart=apart if apart.any() else None, eye=eye)
+                  outward=_outward(pts, normals, border), normals_flipped=flipped, apart=apart if apart.any() else None, eye=eye,
+                  walls=wall_points)
 
 
 EYE_CLEARANCE_M = 0.1  # a given camera eye nearer than this to the scan's points is refused (a depth sensor sees from >= ~0.2 m)
@@ -392,6 +418,77 @@ def _floor_mask(pts: np.ndarray, size: float) -> np.ndarray:
 STRAY_CLUSTER = 20  # points (of the up to 30,000 the graph is built on): a smaller cluster of the radius graph is stray
 STRAY_SHARE = 0.001  # ... and so is one with less than this share of the largest cluster's points
 STRAY_MAIN = 0.02  # a cluster under this share of the largest's points is kept apart from the main surface (Target.apart)
+
+
+WALL_TOL_M = 0.015  # a wall's (or any background plane's) points lie within this of its plane (a depth sensor's noise)
+WALL_AREA_M2 = 1.0  # ... and cover at least this much of it (plane_area); a body's flattest 3 cm slab covers far less
+WALL_MIN_SHARE = 0.05  # ... with at least this share of the points
+WALL_HORIZONTAL = np.cos(np.radians(10.0))  # ... and not horizontal (its normal within 10 degrees of z: a floor, left to _floor_mask)
+
+
+def _wall_mask(pts: np.ndarray, keep: np.ndarray, planes: int = 2) -> np.ndarray:
+    """(N,) int, 1 to ``planes`` for the points (N, 3), canonical metres, on each of up to ``planes`` large planes among
+    those kept (``keep``, (N,) bool), 0 elsewhere: the
+    walls or floor behind and under a body that a depth camera sees (a floor the z-up floor rule missed: a file read in
+    the wrong frame). Planes are proposed by RANSAC on a fixed subsample (its own seed: the scan's generator is left
+    alone), each through a point and two of its 40 nearest, and the 10 with the most points within ``WALL_TOL_M`` are
+    refitted by least squares on their inliers (twice) in turn; the first not horizontal (``WALL_HORIZONTAL``) covering
+    ``WALL_AREA_M2`` (:func:`plane_area`) is taken."""
+    out = np.zeros(len(pts), dtype=np.int64)
+    g = np.random.default_rng(0)
+    for label in range(1, planes + 1):
+        cand = np.flatnonzero(keep & (out == 0))
+        if len(cand) < 1000:
+            break
+        sub = pts[cand[g.choice(len(cand), min(4000, len(cand)), replace=False)]].astype(np.float64)
+        seeds = g.integers(0, len(sub), 300)
+        _, nbr = cKDTree(sub).query(sub[seeds], k=40)
+        pick = nbr[np.arange(300)[:, None], g.integers(1, 40, size=(300, 2))]
+        a, b, c = sub[seeds], sub[pick[:, 0]], sub[pick[:, 1]]
+        n = np.cross(b - a, c - a)
+        ok = np.linalg.norm(n, axis=1) > 1e-12
+        a, n = a[ok], n[ok] / np.linalg.norm(n[ok], axis=1, keepdims=True)
+        a, n = a[np.abs(n[:, 2]) < WALL_HORIZONTAL], n[np.abs(n[:, 2]) < WALL_HORIZONTAL]  # floors are the floor rule's
+        if len(n) == 0:
+            break
+        counts = (np.abs(sub @ n.T - np.einsum("kd,kd->k", n, a)) < WALL_TOL_M).sum(axis=0)
+        found = False
+        for k in np.argsort(-counts)[:10]:
+            if counts[k] < WALL_MIN_SHARE * len(sub):
+                break
+            centre, normal = a[k], n[k]
+            for _ in range(2):  # least squares on the inliers
+                inl = keep & (out == 0) & (np.abs((pts - centre) @ normal) < WALL_TOL_M)
+                if inl.sum() < 3:
+                    break
+                centre = pts[inl].mean(axis=0)
+                _, _, vt = np.linalg.svd(pts[inl] - centre, full_matrices=False)
+                normal = vt[2]
+            inl = keep & (out == 0) & (np.abs((pts - centre) @ normal) < WALL_TOL_M)
+            if abs(normal[2]) > WALL_HORIZONTAL:  # a floor in this frame: the floor rule's (it keeps the soles)
+                continue
+            if inl.sum() >= 3 and plane_area(pts[inl] - centre, vt[:2]) >= WALL_AREA_M2:
+                out[inl] = label
+                found = True
+                break
+        if not found:
+            break
+    return out
+
+
+def plane_area(offsets: np.ndarray, axes: np.ndarray, cell: float = 0.05) -> float:
+    """m^2 a plane's points cover, their offsets (N, 3) from a point of it along its two ``axes`` (2, 3): the ``cell``-wide
+    cells of its plane that are occupied along with all 8 neighbours (a wall fills its cells; a plane cutting a body
+    meets its surface in strips one or two cells wide)."""
+    ij = np.floor(offsets @ axes.T / cell).astype(np.int64)
+    ij -= ij.min(axis=0) - 1
+    grid = np.zeros(tuple(ij.max(axis=0) + 2), dtype=bool)
+    grid[ij[:, 0], ij[:, 1]] = True
+    inner = grid[1:-1, 1:-1].copy()
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            inner &= grid[1 + di:grid.shape[0] - 1 + di, 1 + dj:grid.shape[1] - 1 + dj]
+    return float(inner.sum()) * cell**2
 
 
 def _stray_mask(pts: np.ndarray, keep: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
