@@ -168,7 +168,8 @@ def _resolve_up(scan, frame, target, tmpl, units, seed, deadline, timings, progr
     times z's score); a z-up single view of the widest pose, doubted, scored 0.67 (z: 177 mm, y: 459). Where a floor
     lies under the body along one horizontal axis alone (:func:`prepare.floor_axes`), that axis takes z's place as the
     one a candidate must clearly beat (a depth camera's own frame with its floor: -y scored 0.56 times z)."""
-    cands = prepare.up_candidates(target.points, walls=target.walls)
+    floors = prepare.floor_axes(target.points, target.walls)
+    cands = prepare.up_candidates(target.points, floors=floors)
     if not cands:
         return frame, target, None
     from meshreg.methods import hybrid
@@ -190,7 +191,6 @@ def _resolve_up(scan, frame, target, tmpl, units, seed, deadline, timings, progr
 
     axes = ["z"] + cands
     scores = dict(zip(axes, parallel.map_tasks(score, axes)))  # independent: both cores (meshreg.parallel)
-    floors = prepare.floor_axes(target.points, target.walls)
     base = floors[0] if len(floors) == 1 else "z"  # a floor under the body along one axis makes it the one to beat
     best = min(scores, key=scores.get)
     if scores[best] > UP_SWITCH * scores[base]:  # not clearly better: a wide pose seen once explains badly either way

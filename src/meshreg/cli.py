@@ -228,7 +228,7 @@ def cmd_register(args) -> int:
     if ext not in MESH_FORMATS + (".npy",):
         raise MeshregError(f"--out must end in one of {', '.join(MESH_FORMATS + ('.npy',))}; got '{ext or '(none)'}'")
     Deadline(args.max_seconds)  # validate before any work
-    eye = None if args.camera_eye is None else _three_numbers(args.camera_eye, "--camera-eye")
+    eye = _camera_eye(args)
     t0 = time.perf_counter()
     reg = register(args.scan, template=args.template, method=args.method, landmarks=args.landmarks,
                    units=args.units, up=args.up, progress=not args.quiet, seed=args.seed,
@@ -243,6 +243,11 @@ def cmd_register(args) -> int:
     if not args.quiet:
         note_uncovered(reg)
     return 0
+
+
+def _camera_eye(args) -> list | None:
+    """``--camera-eye`` as [x, y, z], or None where it is not given."""
+    return None if args.camera_eye is None else _three_numbers(args.camera_eye, "--camera-eye")
 
 
 def _three_numbers(text: str, flag: str) -> list:
@@ -398,7 +403,7 @@ def cmd_batch(args) -> int:
     if args.template not in ("anny", "anny-hand"):
         raise MeshregError("--template must be 'anny' or 'anny-hand' in a batch")
     Deadline(args.max_seconds)
-    eye = None if args.camera_eye is None else _three_numbers(args.camera_eye, "--camera-eye")
+    eye = _camera_eye(args)
     s = run_batch(args.in_dir, args.out_dir, method=args.method, template=args.template, workers=args.workers,
                   address=args.address, units=args.units, up=args.up, max_seconds=args.max_seconds, progress=not args.quiet,
                   html=args.html, camera_eye=eye)
@@ -419,7 +424,7 @@ def cmd_fit(args) -> int:
         raise MeshregError(f"-o must be a .json file; got '{args.out}'")
     _mesh_out(args.mesh)
     Deadline(args.max_seconds)
-    eye = None if args.camera_eye is None else _three_numbers(args.camera_eye, "--camera-eye")
+    eye = _camera_eye(args)
     t0 = time.perf_counter()
     params = fit(args.source, offsets=args.offsets, units=args.units, up=args.up, method=args.method, seed=args.seed,
                  max_seconds=args.max_seconds, progress=not args.quiet, camera_eye=eye)

@@ -129,18 +129,19 @@ def up_rotation(up: str) -> np.ndarray:
     return table[up]
 
 
-def up_candidates(points: np.ndarray, ratio: float = UP_RATIO, walls: list | None = None) -> list[str]:
+def up_candidates(points: np.ndarray, ratio: float = UP_RATIO, walls: list | None = None, floors: list | None = None) -> list[str]:
     """Up axes worth testing besides z for a cleaned body scan (N, 3) read z-up: both signs of each
     horizontal axis along which it is at least ``ratio`` times as long as along z (1st-99th
     percentile extents). A standing body is longest along its up axis: on 200 synthetic bodies (rest
     to the widest poses, any facing, full and single-view scans) z-up, 3 raise a doubt (the widest
     poses: the check costs time there, and z wins it); the same bodies in x- or y-up files, 399 of
     400 do. Also each signed horizontal axis along which the points, with one of the ``walls`` [(M, 3)] the cleaning removed
-    (:attr:`Target.walls`), show a floor (:func:`floor_under`), and not the opposite of one (the floor above the head)."""
+    (:attr:`Target.walls`), show a floor (:func:`floor_axes`, or ``floors`` where the caller has them), and not the
+    opposite of one (the floor above the head)."""
     lo, hi = np.percentile(np.asarray(points, np.float64), [1, 99], axis=0)
     ext = hi - lo
     out = [a for i, name in ((0, "x"), (1, "y")) if ext[i] > ratio * ext[2] for a in (name, "-" + name)]
-    floors = floor_axes(points, walls)
+    floors = floor_axes(points, walls) if floors is None else floors
     upside_down = {a[1:] if a.startswith("-") else "-" + a for a in floors}  # a body stands on its floor, not under it
     kept = [a for a in out if a not in upside_down]
     return kept + [a for a in floors if a not in kept]
@@ -447,8 +448,9 @@ def _wall_mask(pts: np.ndarray, keep: np.ndarray, planes: int = 2) -> np.ndarray
         a, b, c = sub[seeds], sub[pick[:, 0]], sub[pick[:, 1]]
         n = np.cross(b - a, c - a)
         ok = np.linalg.norm(n, axis=1) > 1e-12
-        a, n = a[ok], n[ok] / np.linalg.norm(n[ok], axis=1, keepdims=True)
-        a, n = a[np.abs(n[:, 2]) < WALL_HORIZONTAL], n[np.abs(n[:, 2]) < WALL_HORIZONTAL]  # floors are the floor rule's
+        n = n[ok] / np.linalg.norm(n[ok], axis=1, keepdims=True)
+        upright = np.abs(n[:, 2]) < WALL_HORIZONTAL  # floors are the floor rule's
+        a, n = a[ok][upright], n[upright]
         if len(n) == 0:
             break
         counts = (np.abs(sub @ n.T - np.einsum("kd,kd->k", n, a)) < WALL_TOL_M).sum(axis=0)
@@ -480,15 +482,13 @@ def plane_area(offsets: np.ndarray, axes: np.ndarray, cell: float = 0.05) -> flo
     """m^2 a plane's points cover, their offsets (N, 3) from a point of it along its two ``axes`` (2, 3): the ``cell``-wide
     cells of its plane that are occupied along with all 8 neighbours (a wall fills its cells; a plane cutting a body
     meets its surface in strips one or two cells wide)."""
+    from scipy.ndimage import binary_erosion
+
     ij = np.floor(offsets @ axes.T / cell).astype(np.int64)
-    ij -= ij.min(axis=0) - 1
-    grid = np.zeros(tuple(ij.max(axis=0) + 2), dtype=bool)
+    ij -= ij.min(axis=0)
+    grid = np.zeros(tuple(ij.max(axis=0) + 1), dtype=bool)
     grid[ij[:, 0], ij[:, 1]] = True
-    inner = grid[1:-1, 1:-1].copy()
-    for di in (-1, 0, 1):
-        for dj in (-1, 0, 1):
-            inner &= grid[1 + di:grid.shape[0] - 1 + di, 1 + dj:grid.shape[1] - 1 + dj]
-    return float(inner.sum()) * cell**2
+    return float(binary_erosion(grid, structure=np.ones((3, 3), bool)).sum()) * cell**2
 
 
 def _stray_mask(pts: np.ndarray, keep: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
