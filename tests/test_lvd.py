@@ -1182,3 +1182,19 @@ def test_a_phenotype_stuck_in_a_local_minimum_is_restarted_from_the_mean():
     # measured: 15.9 mm off, scoring 10.9 mm (the truth 0.0); restarted 1.0 mm off, 3.1 mm, age 0.16 and height 0.73
     assert err(wrong) > 0.01 and fixed.phenotype[1] < 0.3 < wrong.phenotype[1], (err(wrong), wrong.phenotype, fixed.phenotype)
     assert kept and s < 0.5 * s_wrong and err(fixed) < 0.2 * err(wrong), (err(wrong), err(fixed), s_wrong, s)
+
+
+def test_lvd_views_explained_on_both_cores_as_here():
+    """The hybrid explains LVD's views by Anny on both cores (``parallel.map_tasks``: one torch thread each, the second
+    view in a forked helper where it may): the bodies are those of the fits made here one after the other, to the bit."""
+    from meshreg import anny_fit, parallel
+    from meshreg.anny_params import AnnyParams
+
+    rng = np.random.default_rng(3)
+    truth = AnnyParams.neutral().vertices(canonical=True)
+    views = [(truth + rng.normal(scale=0.01, size=truth.shape), rng.uniform(0.2, 1.0, len(truth))) for _ in range(2)]
+    fo = anny_fit.FitOptions(iters=(4, 6, 8))
+    fit = lambda view: anny_fit.fit_correspondences(view[0], view[1], fo).pose
+    here = [fit(v) for v in views]
+    shared = parallel.map_tasks(fit, views)
+    assert all(np.array_equal(a, b) for a, b in zip(here, shared))

@@ -728,34 +728,43 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
     predictions = cache.setdefault("lvd", {})  # by view: LVD's output
     explained = cache.setdefault("anny", {})  # by view: (score, params, rough score) of its explained body
 
-    def lvd_and_fit(deg, points):
-        """LVD's view ``deg`` of ``points`` and its body explained by Anny: (prediction, (score, params, rough score))."""
-        t = time.perf_counter()
-        prediction = lvd_view(model, points, tmpl, deg)
-        timings["lvd"] = timings.get("lvd", 0.0) + time.perf_counter() - t
-        deadline.check("LVD")
-        t = time.perf_counter()
+    def explain(prediction):
+        """LVD's prediction explained by Anny: (score, params, rough score)."""
         params = anny_fit.fit_correspondences(prediction[0], prediction[1], fo, deadline=deadline)
         b = params.vertices(canonical=True)
         score = judge(b)
+        return score, params, score if not partial else fit_score(b, target.points)
+
+    def lvd_and_fit(degs, points):
+        """LVD's views ``degs`` of ``points`` (here, in turn) and their bodies explained by Anny (on both cores:
+        :mod:`meshreg.parallel`): [(prediction, (score, params, rough score))] in the order of ``degs``."""
+        t = time.perf_counter()
+        preds = [lvd_view(model, points, tmpl, deg) for deg in degs]
+        timings["lvd"] = timings.get("lvd", 0.0) + time.perf_counter() - t
+        deadline.check("LVD")
+        t = time.perf_counter()
+        bodies = parallel.map_tasks(explain, preds) if len(preds) > 1 else [explain(p) for p in preds]
         timings["anny_fit"] = timings.get("anny_fit", 0.0) + time.perf_counter() - t
-        return prediction, (score, params, score if not partial else fit_score(b, target.points))
+        return list(zip(preds, bodies))
 
     inputs = target.lvd_inputs()
     if "lvd_points" not in cache:  # step 1: where clusters are kept apart, all points or the main surface alone
         cache["lvd_points"] = "all"
         if len(inputs) > 1:
-            both = {name: lvd_and_fit(0.0, pts) for name, pts in inputs.items()}
+            both = {name: lvd_and_fit([0.0], pts)[0] for name, pts in inputs.items()}
             cache["lvd_points"] = min(both, key=lambda name: both[name][1][0])
             predictions[0.0], explained[0.0] = both[cache["lvd_points"]]
     lvd_points = inputs[cache["lvd_points"]]
 
-    def try_views(views):
+    def try_views(views, ahead=()):
+        """The LVD views ``views`` among the fits; ``ahead``: views likely asked for next, predicted and explained now
+        beside them (the second core is idle otherwise) but not among the fits yet."""
+        missing = [deg for deg in (*views, *ahead) if deg not in predictions]
+        for deg, (prediction, fitted) in zip(missing, lvd_and_fit(missing, lvd_points) if missing else ()):
+            predictions[deg], explained[deg] = prediction, fitted
         for deg in views:
             if deg in fits:
                 continue
-            if deg not in predictions:
-                predictions[deg], explained[deg] = lvd_and_fit(deg, lvd_points)
             v, conf, _ = predictions[deg]
             score, params, rough[deg] = explained[deg]
             fits[deg] = [score, params, v, conf, None]
@@ -775,7 +784,10 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
 
     state = cache.get(("body", keep))  # the repaired body of an earlier run with the same refinement
     if state is None:
-        try_views(VIEWS[0])
+        # a single view's whole-body fit_score is above GOOD_FIT on nearly all (83 of 88 in session 51's sets): its turned view
+        # is explained beside the first; on a full scan not (asked on 18 of 24 wide and held-out scans, the demo's not: its
+        # LVD views took 2.79 -> 4.17 s where the turned one went unused, 6.31 -> 4.33 where it was used; BENCHMARKS "Session 53")
+        try_views(VIEWS[0], VIEWS[1] if partial else ())
         if min(rough.values()) > GOOD_FIT:  # LVD may have confused front and back
             try_views(VIEWS[1])
         body_score, params, body_v = refine_best()
