@@ -11,7 +11,9 @@
    a held-out arms-up view 47.6 mm without its hand's points, 6.4 with them; a full scan with a ball 60 cm
    beside it 442.3 mm with the ball's points, 2.3 without; BENCHMARKS "Session 38").
 2. Each prediction is explained by Anny's pose and phenotype (:mod:`meshreg.anny_fit`,
-   confidence-weighted, robust): a body model cannot follow LVD's local errors.
+   confidence-weighted, robust): a body model cannot follow LVD's local errors. Views asked at once are
+   explained on both cores (:func:`meshreg.parallel.map_tasks`, the same bodies to the bit); on a single view,
+   whose whole-body score nearly always asks for the turned view, that view is explained beside the first.
 3. The better-explaining body (``fit_score`` on the scan) is refined on the scan's surface
    (ICP rounds on the parametric body; on a full scan ``FULL_SCAN_REFINEMENT``: 24 rounds, point to
    plane both ways, the robust scale and reach annealed, L-BFGS on variables scaled so that each moves
