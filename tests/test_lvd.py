@@ -1198,3 +1198,23 @@ def test_lvd_views_explained_on_both_cores_as_here():
     here = [fit(v) for v in views]
     shared = parallel.map_tasks(fit, views)
     assert all(np.array_equal(a, b) for a, b in zip(here, shared))
+
+
+def test_mirrored_arm_move_puts_an_arm_where_the_other_one_mirrored_is():
+    """The single views' mirrored-arm move: a body whose left arm is fitted raised over the head while its right one hangs at
+    rest gets its left arm at rest too (the right one mirrored across the body's midplane), within 2 cm at every joint of
+    the arm and hand; the right arm and the rest of the body stay where they were."""
+    from meshreg import anny_fit, body
+    from meshreg.anny_params import AnnyParams
+    from meshreg.errors import Deadline
+    from meshreg.methods import hybrid
+
+    labels, truth = body.bone_labels(), AnnyParams.neutral()
+    wrong = dataclasses.replace(truth, pose=truth.pose.copy())
+    wrong.pose[labels.index("upperarm01.L"), 1] = -2.2  # raised over the head
+    wrong.pose[labels.index("lowerarm01.L"), 0] = 1.0
+    arm, other = hybrid.descendants("upperarm01.L"), hybrid.descendants("upperarm01.R")
+    err = lambda p, bones: np.linalg.norm(p.joints(canonical=True)[bones] - truth.joints(canonical=True)[bones], axis=1).max()
+    moved = hybrid.limb_move(wrong, hybrid.MIRRORED_ARMS[0], anny_fit.FitOptions(iters=(10, 20, 30)), Deadline())
+    assert err(wrong, arm) > 0.3 and err(moved, arm) < 0.02, (err(wrong, arm), err(moved, arm))
+    assert err(moved, other) < 0.01, err(moved, other)

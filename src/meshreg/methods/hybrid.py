@@ -69,7 +69,11 @@
    forearm or a whole arm put back at rest (``SINGLE_VIEW_RESETS``, judged by ``view_score``: a forearm fitted
    out of the camera's sight where the scan shows it elsewhere; measured on 24 orthographic and 24 depth-camera
    views: 11 better, by 1.3-48.6 mm, none worse; 5-7 s more a view), then a limb pointed at the seen points the body
-   leaves unexplained (``REACHES``; measured on the same 48 views: one kept, depth 6531 34.2 -> 12.6 mm, the rest the same).
+   leaves unexplained (``REACHES``; measured on the same 48 views: one kept, depth 6531 34.2 -> 12.6 mm, the rest the same),
+   then, kept only if it explains the view better by ``REPAIR_MIN_GAIN``, an arm fitted as the other one mirrored across the
+   body's midplane (``MIRRORED_ARMS``, :func:`mirrored_arm_move`: a view sees one arm well and the far one hardly, and many
+   stances hold the arms alike; measured on the 16 stance views: arms crossed 69.9 -> 28.2 and 60.7 -> 7.9 mm, hands on hips
+   75.0 -> 56.4, bending 29.1 -> 11.7, hands behind the head 13.9 -> 6.4, the other 11 the same; BENCHMARKS "Session 54").
    Where the head's or a limb's reset explains the view about as well as the best (``SINGLE_VIEW_TIE``), the one taking
    the body farthest toward rest is kept: the view does not see where an unseen arm is, and an arm fitted onto the
    head's points or raised out of sight was the worst views' error (dev 6231: its left hand 481 mm off; 72.4 -> 31.5 mm).
@@ -235,6 +239,11 @@ LOCAL_PASSES = 2
 # the single views' repair: the facing flipped (a body fitted facing the other way: fresh single view 9406 385.8 -> 8.2 mm,
 # BENCHMARKS "Session 39"), the head at rest, the forearms and arms at rest, the reaches
 SINGLE_VIEW_STAGES = ((FLIP,), (HEAD_RESET,), SINGLE_VIEW_RESETS, REACHES)
+# ... then, kept by REPAIR_MIN_GAIN, an arm fitted as the other one mirrored across the body (arms crossed or hands on hips seen
+# from one side: the far arm fitted 175-216 mm off, its hand 375-488, where the truth explains the view better; BENCHMARKS "Session 54")
+MIRRORED_ARMS = ("arm.L as the right one mirrored", "arm.R as the left one mirrored")
+MIRRORED_TOP = {MIRRORED_ARMS[0]: "upperarm01.L", MIRRORED_ARMS[1]: "upperarm01.R"}  # move -> the arm's top bone
+SAGITTAL_PAIRS = (("upperarm01.L", "upperarm01.R"), ("upperleg01.L", "upperleg01.R"))  # the joints whose midpoints set the body's midplane
 # ... the flip refined quickly however it scores as built: fitted to the mirrored skeleton from rest, raised arms come out far
 # off (held-out hands behind the head 10201, fitted facing backwards: 182.0 mm; the flip as built 2.7x the body's view_score,
 # after one quick round 1.5x, refined fully 0.55x and 22.3 mm V2V; BENCHMARKS "Session 41")
@@ -288,6 +297,8 @@ def limb_move(params, name: str, opts, deadline, points: np.ndarray | None = Non
         return reach_move(params, name, points, opts, deadline)
     if name in EXCHANGES:
         return exchange_move(params, name, opts, deadline)
+    if name in MIRRORED_ARMS:
+        return mirrored_arm_move(params, name, opts, deadline)
     if name == FLIP:
         target = params.joints(canonical=True)[body.mirror_bones()]
         return anny_fit.fit_joints(facing_turned(params), target, opts, deadline=deadline)
@@ -395,6 +406,29 @@ def exchange_move(params, name: str, opts, deadline):
     out = anny_fit.fit_joints(start, target, opts, deadline=deadline)
     out.pose[descendants(labels[end])] = 0.0  # the hand at rest on the new forearm
     return out
+
+
+def mirrored_arm_move(params, name: str, opts, deadline):
+    """The arm of ``name`` (``MIRRORED_TOP``: its top bone, the hand below it included) fitted where the other arm is, mirrored
+    across the body's midplane (through the midpoints of the fitted shoulders and hips, ``SAGITTAL_PAIRS``, normal to the
+    left-right line between them): started at rest, the body fitted to that skeleton (:func:`meshreg.anny_fit.fit_joints`).
+    A single view sees one arm well and the far one hardly; many stances hold the arms alike."""
+    from meshreg import anny_fit, body
+    from meshreg.anny_data import anny_data
+
+    labels = list(anny_data().bone_labels)
+    arm = descendants(MIRRORED_TOP[name])
+    joints = params.joints(canonical=True)
+    left, right = (joints[[labels.index(pair[k]) for pair in SAGITTAL_PAIRS]] for k in (0, 1))
+    normal = (left - right).sum(axis=0)
+    normal /= max(np.linalg.norm(normal), 1e-9)
+    centre = 0.5 * (left + right).mean(axis=0)
+    other = joints[body.mirror_bones()[arm]]
+    target = joints.copy()
+    target[arm] = other - 2.0 * ((other - centre) @ normal)[:, None] * normal
+    start = dataclasses.replace(params, pose=params.pose.copy())
+    start.pose[arm] = 0.0
+    return anny_fit.fit_joints(start, target, opts, deadline=deadline)
 
 
 RESET_MIN_DEG = 60.0  # the swap check's resets without a kept swap: only of a limb whose top bone is turned at least this far
@@ -812,6 +846,9 @@ def _run(tmpl, target, model, opts, lm, seed, progress, deadline, timings, cache
         elif partial:
             params, body_score, repairs = repair_limbs(params, body_score, target, fo, deadline, SINGLE_VIEW_STAGES, 1, judge,
                                                        tie=SINGLE_VIEW_TIE, any_start=SINGLE_VIEW_ANY_START)
+            params, body_score, more = repair_limbs(params, body_score, target, fo, deadline, (MIRRORED_ARMS,), 1, judge,
+                                                    min_gain=REPAIR_MIN_GAIN)
+            repairs = repairs + more
         else:
             params, body_score, repairs = check_swaps(params, body_score, target, fo, deadline, judge, head)
         timings["limb_repair" if limbs else "head_repair" if head else "swap_check"] = time.perf_counter() - t
