@@ -239,15 +239,16 @@ LOCAL_PASSES = 2
 # the single views' repair: the facing flipped (a body fitted facing the other way: fresh single view 9406 385.8 -> 8.2 mm,
 # BENCHMARKS "Session 39"), the head at rest, the forearms and arms at rest, the reaches
 SINGLE_VIEW_STAGES = ((FLIP,), (HEAD_RESET,), SINGLE_VIEW_RESETS, REACHES)
-# ... then, kept by REPAIR_MIN_GAIN, an arm fitted as the other one mirrored across the body (arms crossed or hands on hips seen
-# from one side: the far arm fitted 175-216 mm off, its hand 375-488, where the truth explains the view better; BENCHMARKS "Session 54")
-MIRRORED_ARMS = ("arm.L as the right one mirrored", "arm.R as the left one mirrored")
-MIRRORED_TOP = {MIRRORED_ARMS[0]: "upperarm01.L", MIRRORED_ARMS[1]: "upperarm01.R"}  # move -> the arm's top bone
-SAGITTAL_PAIRS = (("upperarm01.L", "upperarm01.R"), ("upperleg01.L", "upperleg01.R"))  # the joints whose midpoints set the body's midplane
 # ... the flip refined quickly however it scores as built: fitted to the mirrored skeleton from rest, raised arms come out far
 # off (held-out hands behind the head 10201, fitted facing backwards: 182.0 mm; the flip as built 2.7x the body's view_score,
 # after one quick round 1.5x, refined fully 0.55x and 22.3 mm V2V; BENCHMARKS "Session 41")
 SINGLE_VIEW_ANY_START = (FLIP,)
+# the single views' last repair stage (after SINGLE_VIEW_STAGES, kept by REPAIR_MIN_GAIN): an arm fitted as the other one mirrored
+# across the body (arms crossed or hands on hips seen from one side: the far arm fitted 175-216 mm off, its hand 375-488, where the
+# truth explains the view better; BENCHMARKS "Session 54")
+MIRRORED_ARMS = ("arm.L as the right one mirrored", "arm.R as the left one mirrored")
+MIRRORED_TOP = {MIRRORED_ARMS[0]: "upperarm01.L", MIRRORED_ARMS[1]: "upperarm01.R"}  # move -> the arm's top bone
+SAGITTAL_PAIRS = (("upperarm01.L", "upperarm01.R"), ("upperleg01.L", "upperleg01.R"))  # the joints whose midpoints set the body's midplane
 HEAD_BONES = ("neck01", "neck02", "neck03", "head")
 RESET_TOP = {"lower leg.L at rest": "lowerleg01.L", "lower leg.R at rest": "lowerleg01.R", "forearm.L at rest": "lowerarm01.L",
              "forearm.R at rest": "lowerarm01.R", "arm.L at rest": "upperarm01.L", "arm.R at rest": "upperarm01.R",
